@@ -1,0 +1,40 @@
+"""felnn: feedback-error-learning control of robot manipulators in PyTorch.
+
+Reproduces Miyamoto, Kawato, Setoyama & Suzuki (1988) on a simulated PUMA 260.
+"""
+
+from felnn.control import FELController, PDController
+from felnn.experiments import ExperimentConfig, run_experiment
+from felnn.features import table1_features
+from felnn.learning import History, run
+from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
+from felnn.optim import FELOptimizer, fel_backward
+from felnn.plant import LinkParams, MotorParams, Puma260Params, PumaPlant
+from felnn.trajectory import Trajectory, multisine, test_pattern, training_pattern
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "MODELS",
+    "BasisInverseDynamics",
+    "ExperimentConfig",
+    "FELController",
+    "FELOptimizer",
+    "History",
+    "LinkParams",
+    "MLPInverseDynamics",
+    "MotorParams",
+    "PDController",
+    "Puma260Params",
+    "PumaPlant",
+    "Table1Basis",
+    "Trajectory",
+    "fel_backward",
+    "make_model",
+    "multisine",
+    "run",
+    "run_experiment",
+    "table1_features",
+    "test_pattern",
+    "training_pattern",
+]

@@ -1,0 +1,76 @@
+"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from felnn.experiments import ExperimentConfig, run_experiment
+
+_PRESETS = ("exp1", "exp2", "exp3", "exp4")
+
+
+def _tau(text: str):
+    if text == "table2":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"tau must be a positive number or 'table2', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"tau must be positive, got {text!r}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="felnn", description="Feedback-error-learning experiments (Miyamoto et al. 1988)")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run one of the paper's experiments")
+    r.add_argument("preset", choices=_PRESETS)
+    r.add_argument("--repetitions", type=int, help="repetitions of the 6 s pattern (default 300)")
+    r.add_argument("--logdir", help="output root (default runs)")
+    r.add_argument("--name", help="run name (default: the preset)")
+    r.add_argument("--model", choices=("basis", "mlp"))
+    r.add_argument("--tau", type=_tau, help="time constant (s) or 'table2'")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--payload-at", type=int, dest="payload_at")
+    r.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
+    r.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
+    r.add_argument("--no-figures", action="store_true")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "run":
+        overrides = {
+            k: getattr(args, k)
+            for k in ("repetitions", "logdir", "name", "model", "tau", "seed", "payload_at", "checkpoint_every")
+            if getattr(args, k) is not None
+        }
+        if args.no_figures:
+            overrides["figures"] = False
+        try:
+            config = ExperimentConfig.preset(args.preset, **overrides)
+        except ValueError as e:
+            print(f"felnn: error: {e}", file=sys.stderr)
+            return 2
+        try:
+            res = run_experiment(config, resume=not args.no_resume, progress=not args.quiet)
+        except KeyboardInterrupt:
+            print(f"\nfelnn: interrupted; checkpoint written to {config.out_dir / 'checkpoint.pt'}", file=sys.stderr)
+            return 130
+        summary = {k: res[k] for k in ("mse_first", "mse_last", "mse_ratio", "stopped") if k in res}
+        for k in ("test_mse_before", "test_mse_after", "payload", "weight_rel_error"):
+            if k in res:
+                summary[k] = res[k]
+        print(json.dumps(summary, indent=1))
+        print(f"outputs in {config.out_dir}")
+        return 0 if res.get("stopped") is None else 1
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

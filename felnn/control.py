@@ -1,0 +1,150 @@
+"""Feedback controllers in volts. They see only the desired trajectory and measurements."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["FELController", "PDController"]
+
+_VELOCITY_SOURCES = ("difference", "true")
+
+
+def _gains(name: str, value, n: int) -> list[float]:
+    vals = [float(value)] * n if isinstance(value, (int, float)) else [float(v) for v in value]
+    if len(vals) != n:
+        raise ValueError(f"{name} must be a number or {n} numbers, got {value!r}")
+    for v in vals:
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
+    return vals
+
+
+class PDController:
+    """Eq. 5: V_f = Kp (q_d - q) + Kd (qd_d - qd), in volts.
+
+    Like the paper, the joint velocity is by default the backward difference of the
+    measured angles over the control period; ``velocity="true"`` uses the velocity
+    passed in instead (for example the simulator's).
+
+    Args:
+        kp: Proportional gain (V/rad), one number or one per joint.
+        kd: Derivative gain (V s/rad), one number or one per joint.
+        dt: Control period (s), for the backward difference.
+        n_joints: Number of joints.
+        velocity: ``"difference"`` or ``"true"``.
+    """
+
+    def __init__(
+        self,
+        kp: float | Sequence[float],
+        kd: float | Sequence[float],
+        dt: float = 0.01,
+        n_joints: int = 3,
+        velocity: str = "difference",
+    ) -> None:
+        if velocity not in _VELOCITY_SOURCES:
+            raise ValueError(f"velocity must be one of {_VELOCITY_SOURCES}, got {velocity!r}")
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be positive, got {dt!r}")
+        self.kp = _gains("kp", kp, n_joints)
+        self.kd = _gains("kd", kd, n_joints)
+        self.dt = float(dt)
+        self.n_joints = n_joints
+        self.velocity = velocity
+        self._prev: list[float] | None = None
+
+    def __repr__(self) -> str:
+        return f"PDController(kp={self.kp}, kd={self.kd}, dt={self.dt}, velocity={self.velocity!r})"
+
+    def reset(self, q_measured=None) -> None:
+        """Forget the previous measurement; the first difference then uses ``q_measured``."""
+        self._prev = None if q_measured is None else torch.as_tensor(q_measured, dtype=torch.float64).tolist()
+
+    def __call__(
+        self,
+        q_desired: torch.Tensor,
+        qd_desired: torch.Tensor,
+        q_measured: torch.Tensor,
+        qd_measured: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Feedback voltage (V), float64 of shape (n,); all inputs have shape (n,)."""
+        return torch.tensor(
+            self.compute(q_desired.tolist(), qd_desired.tolist(), q_measured.tolist(),
+                         None if qd_measured is None else qd_measured.tolist()),
+            dtype=torch.float64,
+        )  # fmt: skip
+
+    def compute(self, q_des: list[float], qd_des: list[float], q_meas: list[float], qd_meas=None) -> list[float]:
+        """The same as calling the controller, on Python floats (the fast path of the loop)."""
+        n = self.n_joints
+        if len(q_meas) != n or len(q_des) != n or len(qd_des) != n:
+            raise ValueError(f"PDController expects {n} joints, got {len(q_des)}, {len(qd_des)}, {len(q_meas)}")
+        if self.velocity == "true":
+            if qd_meas is None:
+                raise ValueError('velocity="true" needs qd_measured')
+            vel = qd_meas
+        else:
+            prev = self._prev if self._prev is not None else q_meas
+            inv = 1.0 / self.dt
+            vel = [(a - b) * inv for a, b in zip(q_meas, prev, strict=True)]
+        self._prev = list(q_meas)
+        kp, kd = self.kp, self.kd
+        return [kp[j] * (q_des[j] - q_meas[j]) + kd[j] * (qd_des[j] - vel[j]) for j in range(n)]
+
+    def state_dict(self) -> dict:
+        return {"prev": None if self._prev is None else list(self._prev)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._prev = None if state["prev"] is None else list(state["prev"])
+
+
+class FELController:
+    """V = V_i + V_f: the inverse-dynamics model's feedforward on the desired trajectory
+    plus the feedback voltage (paper Fig. 4b).
+
+    Args:
+        model: Maps (q_d, qd_d, qdd_d) to V_i; ``None`` for feedback alone.
+        feedback: The feedback controller, e.g. :class:`PDController`.
+        delay_steps: Transport delay of the feedback loop in control periods (the
+            transcortical loop, 40-60 ms = 4-6 steps at 10 ms). 0 (off) by default.
+            The delayed V_f is both applied and used as the learning signal.
+    """
+
+    def __init__(self, model, feedback: PDController, delay_steps: int = 0) -> None:
+        if not (isinstance(delay_steps, int) and delay_steps >= 0):
+            raise ValueError(f"delay_steps must be a non-negative integer, got {delay_steps!r}")
+        self.model = model
+        self.feedback = feedback
+        self.delay_steps = delay_steps
+        self._queue: list[list[float]] = []
+
+    def reset(self, q_measured=None) -> None:
+        self.feedback.reset(q_measured)
+        self._queue = [[0.0] * self.feedback.n_joints for _ in range(self.delay_steps)]
+
+    def delayed(self, v_fb: list[float]) -> list[float]:
+        """Push this period's V_f and return the one that reaches the motor now."""
+        if not self.delay_steps:
+            return v_fb
+        self._queue.append(v_fb)
+        return self._queue.pop(0)
+
+    def __call__(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor, q_measured: torch.Tensor):
+        """Returns (V, V_i, V_f), each float64 of shape (n,), for one sample (n,)."""
+        v_fb = torch.tensor(self.delayed(self.feedback.compute(q_d.tolist(), qd_d.tolist(), q_measured.tolist())))
+        if self.model is None:
+            v_i = torch.zeros_like(v_fb)
+        else:
+            with torch.no_grad():
+                v_i = self.model(q_d, qd_d, qdd_d).to(torch.float64)
+        return v_i + v_fb, v_i, v_fb
+
+    def state_dict(self) -> dict:
+        return {"feedback": self.feedback.state_dict(), "queue": [list(v) for v in self._queue]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.feedback.load_state_dict(state["feedback"])
+        self._queue = [list(v) for v in state["queue"]]

@@ -1,0 +1,202 @@
+"""Inverse-dynamics models as torch layers: the Table-1 basis and a three-layer MLP.
+
+Both map the desired trajectory (q_d, qd_d, qdd_d), shapes (..., n), to the
+feedforward voltage V_i, shape (..., n). They know nothing of the plant.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import ClassVar
+
+import torch
+from torch import nn
+
+from felnn.features import DEFAULT_SIGN_WIDTH, TABLE1_SIZES, table1_features, table1_names
+
+__all__ = ["MODELS", "BasisInverseDynamics", "MLPInverseDynamics", "Table1Basis", "make_model"]
+
+
+class Table1Basis:
+    """The 43 subsystems of Table 1 as a pluggable basis.
+
+    A basis is any object with ``sizes`` (functions per joint), ``names`` and a call
+    ``basis(q, qd, qdd) -> tuple of (..., sizes[j]) tensors``. The 6-DOF symbolic basis
+    follows the same protocol.
+    """
+
+    sizes = TABLE1_SIZES
+
+    def __init__(self, sign_width: float = DEFAULT_SIGN_WIDTH) -> None:
+        if not sign_width > 0:
+            raise ValueError(f"sign_width must be positive, got {sign_width!r}")
+        self.sign_width = sign_width
+
+    @property
+    def names(self) -> tuple[tuple[str, ...], ...]:
+        return table1_names()
+
+    def __call__(self, q, qd, qdd):
+        return table1_features(q, qd, qdd, self.sign_width)
+
+    def __repr__(self) -> str:
+        return f"Table1Basis(sign_width={self.sign_width})"
+
+
+def _check_inputs(n: int, *xs: torch.Tensor) -> None:
+    for name, x in zip(("q_d", "qd_d", "qdd_d"), xs, strict=False):
+        if x.shape[-1:] != (n,):
+            raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
+
+
+class BasisInverseDynamics(nn.Module):
+    """V_ij = sum_k w_kj f_kj(q_d, qd_d, qdd_d): one linear neuron per joint over fixed
+    nonlinear subsystems (paper Fig. 4b). Weights start at 0.
+
+    Args:
+        basis: The subsystem functions (default: :class:`Table1Basis`).
+        dtype: Weight dtype; float64 by default so that learned weights can be compared
+            with the true coefficients to many digits.
+
+    Attributes:
+        weights: One parameter vector per joint, shapes (sizes[j],), in volts per unit
+            of the subsystem output.
+    """
+
+    def __init__(self, basis: Callable | None = None, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        self.basis = basis if basis is not None else Table1Basis()
+        self.sizes = tuple(int(s) for s in self.basis.sizes)
+        self.weights = nn.ParameterList([nn.Parameter(torch.zeros(s, dtype=dtype)) for s in self.sizes])
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.sizes)
+
+    def features(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Subsystem outputs per joint, shapes (..., sizes[j]), in the weights' dtype."""
+        _check_inputs(self.n_joints, q_d, qd_d, qdd_d)
+        dtype = self.weights[0].dtype
+        return tuple(f.to(dtype) for f in self.basis(q_d.to(dtype), qd_d.to(dtype), qdd_d.to(dtype)))
+
+    def forward_features(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
+        """V_i from precomputed subsystem outputs; shape (..., n)."""
+        return torch.stack([f @ w for f, w in zip(features, self.weights, strict=True)], dim=-1)
+
+    def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
+        """Feedforward voltage V_i (V), shape (..., n)."""
+        return self.forward_features(self.features(q_d, qd_d, qdd_d))
+
+    @torch.no_grad()
+    def contributions(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Mean magnitude |w_k f_k| of each subsystem over the samples (paper Fig. 12b).
+
+        Inputs have shape (N, n); returns one (sizes[j],) tensor per joint, in volts.
+        """
+        return tuple((f * w).abs().mean(0) for f, w in zip(self.features(q_d, qd_d, qdd_d), self.weights, strict=True))
+
+    @torch.no_grad()
+    def fel_gradients_(self, features: Sequence[torch.Tensor], v_fb: Sequence[float] | torch.Tensor) -> None:
+        """Set ``.grad`` to what autograd gives for ``forward_features(features)`` with
+        upstream gradient ``-v_fb``: grad_j = f_j * (-V_fj).
+
+        Args:
+            features: One sample's subsystem outputs, shapes (sizes[j],).
+            v_fb: Feedback voltage (V), n numbers.
+        """
+        v = v_fb.tolist() if isinstance(v_fb, torch.Tensor) else list(v_fb)
+        for f, w, vj in zip(features, self.weights, v, strict=True):
+            w.grad = f * (-vj)
+
+
+class MLPInverseDynamics(nn.Module):
+    """A three-layer network (input, one hidden layer, output) with no prior knowledge of
+    the dynamics (paper Discussion).
+
+    Input encoding: ``"sincos"`` (default) feeds sin q, cos q, qd / velocity_scale and
+    qdd / acceleration_scale (4n inputs); ``"raw"`` feeds q, qd / velocity_scale and
+    qdd / acceleration_scale (3n inputs). The scales bring typical inputs to order 1.
+
+    Initialization: hidden layer with PyTorch's default (Kaiming-uniform) under the
+    global seed; output layer zero, so that V_i = 0 at the start, as for the basis.
+
+    Args:
+        n_joints: Number of joints.
+        hidden: Width of the hidden layer.
+        activation: ``"tanh"`` (default), ``"relu"``, ``"silu"`` or ``"softplus"``.
+        encoding: ``"sincos"`` or ``"raw"``.
+        velocity_scale: rad/s that maps to input 1.
+        acceleration_scale: rad/s^2 that maps to input 1.
+        output_scale: volts of output per unit of the last layer.
+        dtype: Parameter dtype.
+    """
+
+    _ACTIVATIONS: ClassVar[dict[str, type[nn.Module]]] = {
+        "tanh": nn.Tanh,
+        "relu": nn.ReLU,
+        "silu": nn.SiLU,
+        "softplus": nn.Softplus,
+    }
+
+    def __init__(
+        self,
+        n_joints: int = 3,
+        hidden: int = 64,
+        activation: str = "tanh",
+        encoding: str = "sincos",
+        velocity_scale: float = 2.0,
+        acceleration_scale: float = 5.0,
+        output_scale: float = 1.0,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__()
+        if activation not in self._ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(self._ACTIVATIONS)}, got {activation!r}")
+        if encoding not in ("sincos", "raw"):
+            raise ValueError(f"encoding must be 'sincos' or 'raw', got {encoding!r}")
+        for name, v in (("hidden", hidden), ("n_joints", n_joints)):
+            if not (isinstance(v, int) and v > 0):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name, v in (
+            ("velocity_scale", velocity_scale),
+            ("acceleration_scale", acceleration_scale),
+            ("output_scale", output_scale),
+        ):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v!r}")
+        self.n_joints = n_joints
+        self.encoding = encoding
+        self.velocity_scale = velocity_scale
+        self.acceleration_scale = acceleration_scale
+        self.output_scale = output_scale
+        n_in = (4 if encoding == "sincos" else 3) * n_joints
+        self.hidden = nn.Linear(n_in, hidden, dtype=dtype)
+        self.activation = self._ACTIVATIONS[activation]()
+        self.output = nn.Linear(hidden, n_joints, dtype=dtype)
+        nn.init.zeros_(self.output.weight)
+        nn.init.zeros_(self.output.bias)
+
+    def encode(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
+        """The network input, shape (..., 4n) or (..., 3n)."""
+        _check_inputs(self.n_joints, q_d, qd_d, qdd_d)
+        dtype = self.hidden.weight.dtype
+        q_d, qd_d, qdd_d = (x.to(dtype) for x in (q_d, qd_d, qdd_d))
+        parts = [torch.sin(q_d), torch.cos(q_d)] if self.encoding == "sincos" else [q_d]
+        parts += [qd_d / self.velocity_scale, qdd_d / self.acceleration_scale]
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
+        """Feedforward voltage V_i (V), shape (..., n)."""
+        return self.output_scale * self.output(self.activation(self.hidden(self.encode(q_d, qd_d, qdd_d))))
+
+
+#: Model choice by name.
+MODELS: dict[str, type[nn.Module]] = {"basis": BasisInverseDynamics, "mlp": MLPInverseDynamics}
+
+
+def make_model(kind: str, **kwargs) -> nn.Module:
+    """Build a model from :data:`MODELS` by name."""
+    if kind not in MODELS:
+        raise ValueError(f"unknown model {kind!r}; choose from {sorted(MODELS)}")
+    return MODELS[kind](**kwargs)

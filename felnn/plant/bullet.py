@@ -1,0 +1,78 @@
+"""The simulator wrapper: one PyBullet ``BulletClient`` per plant, never the global one.
+
+It applies every fix of REFERENCE section 2 once, at load time, so that torque control
+does what the equations say: velocity motors off, link damping off, inertia from the
+file, explicit gravity and time step, no file caching.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from functools import partial
+from pathlib import Path
+
+import pybullet
+from pybullet_utils import bullet_client
+
+from felnn.plant.urdf import write_urdf
+
+__all__ = ["BulletSim"]
+
+_URDF_DIR = Path(tempfile.gettempdir()) / "felnn-urdf"
+
+
+class BulletSim:
+    """A DIRECT-mode PyBullet world holding one fixed-base robot.
+
+    Args:
+        urdf_text: The robot's URDF.
+        dt: Physics time step (s).
+        gravity: Gravitational acceleration along -z (m/s^2).
+    """
+
+    def __init__(self, urdf_text: str, dt: float, gravity: float) -> None:
+        self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        c = self.client
+        c.setPhysicsEngineParameter(
+            fixedTimeStep=dt, numSubSteps=0, enableFileCaching=0, deterministicOverlappingPairs=1
+        )
+        c.setTimeStep(dt)
+        c.setGravity(0.0, 0.0, -gravity)
+        path = write_urdf(urdf_text, _URDF_DIR)
+        self.body = c.loadURDF(str(path), useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
+        n_joints = c.getNumJoints(self.body)
+        self.movable = [j for j in range(n_joints) if c.getJointInfo(self.body, j)[2] == pybullet.JOINT_REVOLUTE]
+        self.link_index = {c.getJointInfo(self.body, j)[12].decode(): j for j in range(n_joints)}
+        # Pitfall 1: the default velocity motors hold every joint in place.
+        c.setJointMotorControlArray(
+            self.body, self.movable, pybullet.VELOCITY_CONTROL, forces=[0.0] * len(self.movable)
+        )
+        # Pitfall 3: default damping of 0.04 puts the dynamics outside any basis.
+        for link in [-1, *range(n_joints)]:
+            c.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0)
+        cid = c._client
+        # Bound once: BulletClient builds a new partial on every attribute access,
+        # which would cost more than the physics step itself in the 1 kHz loop.
+        self.get_states = partial(pybullet.getJointStates, self.body, self.movable, physicsClientId=cid)
+        self.mass_matrix = partial(pybullet.calculateMassMatrix, self.body, physicsClientId=cid)
+        self.bias = partial(pybullet.calculateInverseDynamics, self.body, physicsClientId=cid)
+        self.set_torques = partial(
+            pybullet.setJointMotorControlArray,
+            self.body,
+            self.movable,
+            pybullet.TORQUE_CONTROL,
+            physicsClientId=cid,
+        )
+        self.step = partial(pybullet.stepSimulation, physicsClientId=cid)
+
+    def reset_joints(self, q, qd) -> None:
+        for j, a, v in zip(self.movable, q, qd, strict=True):
+            self.client.resetJointState(self.body, j, float(a), float(v))
+
+    def close(self) -> None:
+        if self.client is not None:
+            try:
+                self.client.disconnect()
+            except pybullet.error:
+                pass
+            self.client = None

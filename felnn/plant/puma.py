@@ -1,0 +1,317 @@
+"""The PUMA 260 plant: a PyBullet arm driven by motor voltage (Eq. 3).
+
+One physics step carries the motor model exactly (REFERENCE section 3):
+
+1. read q, qd;
+2. u = C V - B qd - Fc sig(qd);
+3. M = PyBullet mass matrix, h = PyBullet bias torques (gravity, Coriolis);
+4. qdd* = (M + A)^-1 (u - h);
+5. apply tau = u - A qdd* and step: PyBullet then realizes qdd = M^-1 (tau - h) = qdd*.
+
+PyBullet has no rotor inertia, so step 5 is how the armature A enters without leaking
+into other joints (pitfall 5). The voltage is a zero-order hold over ``control_dt``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from felnn.plant.bullet import BulletSim
+from felnn.plant.chain import puma260_chain
+from felnn.plant.ground_truth import forward_dynamics as _forward_dynamics
+from felnn.plant.ground_truth import inverse_dynamics as _inverse_dynamics
+from felnn.plant.params import Puma260Params
+from felnn.plant.table1_weights import table1_true_weights
+from felnn.plant.urdf import chain_to_urdf
+
+__all__ = ["PumaPlant"]
+
+#: The payload of the paper's Experiment IV (kg).
+PAPER_PAYLOAD = 0.315
+
+
+def _as_vector(name: str, value, n: int) -> list[float]:
+    """Validate a length-n finite vector and return it as Python floats."""
+    if isinstance(value, torch.Tensor):
+        if value.shape != (n,):
+            raise ValueError(f"{name} must have shape ({n},), got {tuple(value.shape)}")
+        out = value.tolist()
+    else:
+        try:
+            out = [float(v) for v in value]
+        except TypeError:
+            raise ValueError(f"{name} must be a length-{n} vector, got {value!r}") from None
+        if len(out) != n:
+            raise ValueError(f"{name} must have shape ({n},), got length {len(out)}")
+    for v in out:
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {out!r}")
+    return out
+
+
+class PumaPlant:
+    """The basal three joints of a PUMA 260, simulated in PyBullet and driven by voltage.
+
+    Args:
+        params: Physical parameters (defaults: :class:`Puma260Params`).
+        physics_dt: Physics step (s). 1 ms by default.
+        control_dt: Control period, the zero-order-hold interval of the voltage (s).
+            Must be an integer multiple of ``physics_dt``. 10 ms by default, as in the paper.
+        encoder_resolution: If given, measured angles are rounded to this many rad.
+        dof: Number of joints; only 3 is implemented.
+
+    Attributes:
+        params: The parameters.
+        control_dt: Control period (s).
+        physics_dt: Physics step (s).
+        payload: Mass of the point payload at the hand now (kg).
+    """
+
+    def __init__(
+        self,
+        params: Puma260Params | None = None,
+        *,
+        physics_dt: float = 1e-3,
+        control_dt: float = 1e-2,
+        encoder_resolution: float | None = None,
+        dof: int = 3,
+    ) -> None:
+        if dof != 3:
+            raise ValueError(f"only dof=3 is implemented, got dof={dof!r}")
+        self.params = params if params is not None else Puma260Params()
+        if not (math.isfinite(physics_dt) and physics_dt > 0):
+            raise ValueError(f"physics_dt must be positive, got {physics_dt!r}")
+        if not (math.isfinite(control_dt) and control_dt > 0):
+            raise ValueError(f"control_dt must be positive, got {control_dt!r}")
+        n_sub = round(control_dt / physics_dt)
+        if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
+            raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
+        if encoder_resolution is not None and not (encoder_resolution > 0 and math.isfinite(encoder_resolution)):
+            raise ValueError(f"encoder_resolution must be positive, got {encoder_resolution!r}")
+        self.physics_dt = float(physics_dt)
+        self.control_dt = float(control_dt)
+        self.encoder_resolution = encoder_resolution
+        self._n_sub = n_sub
+        self.payload = 0.0
+        self._chain = puma260_chain(self.params)
+        self._sim = BulletSim(
+            chain_to_urdf(self._chain, limits=self.params.joint_limits), physics_dt, self.params.gravity
+        )
+        m = self.params.motors
+        self._vmax = [mm.voltage_limit for mm in m]
+        self._arm = [mm.armature for mm in m]
+        self._visc = [mm.viscous for mm in m]
+        self._coul = [mm.coulomb for mm in m]
+        self._gain = [mm.gain for mm in m]
+        self._inv_width = 1.0 / self.params.coulomb_width
+        self._steps = 0
+        self._states = None
+        self._last_list = [0.0, 0.0, 0.0]
+        self.reset()
+
+    def _new_sim(self) -> BulletSim:
+        urdf = chain_to_urdf(self._chain, limits=self.params.joint_limits)
+        return BulletSim(urdf, self.physics_dt, self.params.gravity)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def dof(self) -> int:
+        return 3
+
+    @property
+    def time(self) -> float:
+        """Simulated time since the last reset (s)."""
+        return self._steps * self.physics_dt
+
+    def reset(self, q=None, qd=None) -> torch.Tensor:
+        """Put the arm at (q, qd) and the clock at 0; returns the measured angles.
+
+        Args:
+            q: Joint angles (rad), shape (3,). Default: zeros (upright).
+            qd: Joint velocities (rad/s), shape (3,). Default: zeros.
+        """
+        qv = [0.0] * 3 if q is None else _as_vector("q", q, 3)
+        qdv = [0.0] * 3 if qd is None else _as_vector("qd", qd, 3)
+        self._sim.reset_joints(qv, qdv)
+        self._states = None
+        self._steps = 0
+        self._last_list = [0.0, 0.0, 0.0]
+        return self._measure(qv)
+
+    def state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The true joint angles (rad) and velocities (rad/s), each float64 of shape (3,)."""
+        states = self._states if self._states is not None else self._sim.get_states()
+        return (
+            torch.tensor([s[0] for s in states], dtype=torch.float64),
+            torch.tensor([s[1] for s in states], dtype=torch.float64),
+        )
+
+    def _measure(self, q: list[float]) -> torch.Tensor:
+        res = self.encoder_resolution
+        if res is not None:
+            q = [round(a / res) * res for a in q]
+        return torch.tensor(q, dtype=torch.float64)
+
+    def get_state(self) -> dict:
+        """Everything needed to continue the simulation exactly: plain data only."""
+        states = self._states if self._states is not None else self._sim.get_states()
+        return {
+            "q": [s[0] for s in states],
+            "qd": [s[1] for s in states],
+            "steps": self._steps,
+            "payload": self.payload,
+            "last_voltage": list(self._last_list),
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore :meth:`get_state`'s output."""
+        if self.payload != state["payload"]:
+            self.attach_payload(state["payload"])
+        self._sim.reset_joints(state["q"], state["qd"])
+        self._states = None
+        self._steps = int(state["steps"])
+        self._last_list = list(state["last_voltage"])
+
+    # ------------------------------------------------------------------ stepping
+    def saturate(self, voltage) -> list[float]:
+        """Clip a voltage vector to the amplifier limits; returns Python floats."""
+        v = _as_vector("voltage", voltage, 3)
+        return [min(max(x, -lim), lim) for x, lim in zip(v, self._vmax, strict=True)]
+
+    def step(self, voltage) -> torch.Tensor:
+        """Hold ``voltage`` (V, shape (3,)) for one control period; return measured angles.
+
+        The voltage saturates at each motor's limit. Physics runs ``control_dt /
+        physics_dt`` steps of semi-implicit Euler.
+        """
+        v0, v1, v2 = self.saturate(voltage)
+        self._last_list = [v0, v1, v2]
+        q = self._advance(v0, v1, v2, self._n_sub)
+        return self._measure(q)
+
+    @property
+    def last_voltage(self) -> torch.Tensor:
+        """The saturated voltage applied by the latest step (V), float64 of shape (3,)."""
+        return torch.tensor(self._last_list, dtype=torch.float64)
+
+    def step_list(self, voltage: list[float]) -> list[float]:
+        """:meth:`step` on Python floats in and out: the fast path of the learning loop."""
+        if len(voltage) != 3:
+            raise ValueError(f"voltage must have 3 entries, got {voltage!r}")
+        if not all(math.isfinite(x) for x in voltage):
+            raise ValueError(f"voltage must be finite, got {voltage!r}")
+        v0, v1, v2 = (min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True))
+        self._last_list = [v0, v1, v2]
+        q = self._advance(v0, v1, v2, self._n_sub)
+        res = self.encoder_resolution
+        return q if res is None else [round(a / res) * res for a in q]
+
+    def _advance(self, v0: float, v1: float, v2: float, n: int) -> list[float]:
+        # Everything here is Python floats: for 3x3 work that beats any array call.
+        sim = self._sim
+        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
+        set_torques, step = sim.set_torques, sim.step
+        a0, a1, a2 = self._arm
+        b0, b1, b2 = self._visc
+        f0, f1, f2 = self._coul
+        g0, g1, g2 = self._gain
+        cv0, cv1, cv2 = g0 * v0, g1 * v1, g2 * v2
+        iw = self._inv_width
+        tanh = math.tanh
+        zero = [0.0, 0.0, 0.0]
+        s0, s1, s2 = self._states if self._states is not None else get_states()
+        for _ in range(n):
+            q = [s0[0], s1[0], s2[0]]
+            w0, w1, w2 = s0[1], s1[1], s2[1]
+            u0 = cv0 - b0 * w0 - f0 * tanh(w0 * iw)
+            u1 = cv1 - b1 * w1 - f1 * tanh(w1 * iw)
+            u2 = cv2 - b2 * w2 - f2 * tanh(w2 * iw)
+            (m00, m01, m02), (_, m11, m12), (_, _, m22) = mass_matrix(q)
+            h0, h1, h2 = bias(q, [w0, w1, w2], zero)
+            m00 += a0
+            m11 += a1
+            m22 += a2
+            r0, r1, r2 = u0 - h0, u1 - h1, u2 - h2
+            # Symmetric 3x3 solve by cofactors.
+            c00 = m11 * m22 - m12 * m12
+            c01 = m02 * m12 - m01 * m22
+            c02 = m01 * m12 - m02 * m11
+            c11 = m00 * m22 - m02 * m02
+            c12 = m01 * m02 - m00 * m12
+            c22 = m00 * m11 - m01 * m01
+            inv_det = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+            x0 = (c00 * r0 + c01 * r1 + c02 * r2) * inv_det
+            x1 = (c01 * r0 + c11 * r1 + c12 * r2) * inv_det
+            x2 = (c02 * r0 + c12 * r1 + c22 * r2) * inv_det
+            set_torques(forces=[u0 - a0 * x0, u1 - a1 * x1, u2 - a2 * x2])
+            step()
+            s0, s1, s2 = get_states()
+        self._steps += n
+        # The read that ends this period starts the next one.
+        self._states = (s0, s1, s2)
+        return [s0[0], s1[0], s2[0]]
+
+    # ------------------------------------------------------------------ payload
+    def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
+        """Attach a point mass (kg) at the hand, while running. Replaces any payload."""
+        if not (math.isfinite(mass) and mass >= 0.0):
+            raise ValueError(f"payload mass must be finite and non-negative, got {mass!r}")
+        q, qd = self.state()
+        self.payload = float(mass)
+        self._chain = puma260_chain(self.params, self.payload)
+        # A fresh client, not changeDynamics in place: PyBullet's mass-matrix and
+        # inverse-dynamics calls keep a cached model that changeDynamics does not
+        # update (pitfall 11; the tests caught it). The new client is made before the
+        # old one closes, so no freed address can be reused.
+        old = self._sim
+        self._sim = self._new_sim()
+        self._sim.reset_joints(q.tolist(), qd.tolist())
+        self._states = None
+        old.close()
+
+    def detach_payload(self) -> None:
+        """Remove the payload."""
+        self.attach_payload(0.0)
+
+    # ------------------------------------------------------------------ truth
+    def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Voltage (V) that realizes (q, qd, qdd) now, by the independent Newton-Euler
+        model plus the motor model; shapes (..., 3). Ignores the voltage limit."""
+        return _inverse_dynamics(self.params, self._chain, *_as_tensors(q, qd, qdd))
+
+    def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
+        """Joint accelerations (rad/s^2) under voltage (no saturation), by the
+        independent model; shapes (..., 3)."""
+        return _forward_dynamics(self.params, self._chain, *_as_tensors(q, qd, voltage))
+
+    def true_weights(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The Table-1 coefficients, (17,), (16,), (10,), with V = Phi . W for the
+        current payload."""
+        return table1_true_weights(self.params, self._chain, dtype)
+
+    def close(self) -> None:
+        """Disconnect the physics client."""
+        self._sim.close()
+
+    def __enter__(self) -> PumaPlant:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        sim = getattr(self, "_sim", None)
+        if sim is not None:
+            sim.close()
+
+
+def _as_tensors(*xs):
+    out = []
+    for x in xs:
+        t = torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x
+        if t.shape[-1:] != (3,):
+            raise ValueError(f"expected shape (..., 3), got {tuple(t.shape)}")
+        out.append(t)
+    return out

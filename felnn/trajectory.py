@@ -1,0 +1,199 @@
+"""Desired trajectories: the task, kept apart from the robot and the simulator."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Trajectory", "multisine", "test_pattern", "training_pattern"]
+
+
+def _check_samples(name: str, x: torch.Tensor, n: int | None = None) -> None:
+    if x.ndim != 2:
+        raise ValueError(f"{name} must have shape (samples, joints), got {tuple(x.shape)}")
+    if n is not None and x.shape[0] != n:
+        raise ValueError(f"{name} has {x.shape[0]} samples, expected {n}")
+    if not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).nonzero()[0].tolist()
+        raise ValueError(f"{name} must be finite; sample {bad[0]}, joint {bad[1]} is {x[bad[0], bad[1]].item()!r}")
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A desired joint trajectory sampled at the control period.
+
+    Attributes:
+        t: Sample times (s), shape (N,), t[k] = k * dt.
+        q: Angles (rad), shape (N, n).
+        qd: Velocities (rad/s), shape (N, n).
+        qdd: Accelerations (rad/s^2), shape (N, n).
+        dt: Sample period (s).
+    """
+
+    t: torch.Tensor
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
+    dt: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be positive, got {self.dt!r}")
+        if self.t.ndim != 1 or self.t.numel() < 2:
+            raise ValueError(f"t must have shape (N,) with N >= 2, got {tuple(self.t.shape)}")
+        n = self.t.shape[0]
+        _check_samples("q", self.q, n)
+        _check_samples("qd", self.qd, n)
+        _check_samples("qdd", self.qdd, n)
+        if not (self.q.shape == self.qd.shape == self.qdd.shape):
+            raise ValueError(
+                f"q, qd, qdd must share a shape, got {tuple(self.q.shape)}, {tuple(self.qd.shape)}, {tuple(self.qdd.shape)}"
+            )
+        if not torch.isfinite(self.t).all():
+            raise ValueError("t must be finite")
+        steps = self.t.diff()
+        if not torch.allclose(steps, torch.full_like(steps, self.dt), rtol=1e-6, atol=1e-9):
+            raise ValueError(f"t must be evenly spaced by dt={self.dt!r}")
+
+    @property
+    def n_joints(self) -> int:
+        return self.q.shape[1]
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+    @property
+    def duration(self) -> float:
+        """Length of one repetition (s): samples times dt."""
+        return len(self) * self.dt
+
+    @classmethod
+    def from_arrays(cls, q, qd, qdd, dt: float, t=None) -> Trajectory:
+        """Build from sampled arrays of shape (N, n) (tensors, arrays or nested lists)."""
+
+        def as_t(x):
+            return torch.as_tensor(x, dtype=torch.float64).clone()
+
+        q, qd, qdd = as_t(q), as_t(qd), as_t(qdd)
+        if t is None:
+            t = torch.arange(q.shape[0], dtype=torch.float64) * dt
+        return cls(as_t(t), q, qd, qdd, float(dt))
+
+    @classmethod
+    def from_function(cls, fn: Callable[[torch.Tensor], torch.Tensor], duration: float, dt: float) -> Trajectory:
+        """Sample q = fn(t) on t = 0, dt, ..., duration - dt with exact derivatives.
+
+        Args:
+            fn: Maps times (N,) to angles (N, n). It must be written in torch so that
+                autograd differentiates it; each row may depend only on its own time.
+                It may instead return a tuple (q, qd, qdd) of analytic derivatives.
+            duration: Length (s); the sample at ``duration`` is the next repetition's first.
+            dt: Sample period (s).
+        """
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration must be positive, got {duration!r}")
+        if not (math.isfinite(dt) and 0 < dt <= duration):
+            raise ValueError(f"dt must be in (0, duration], got {dt!r}")
+        n = round(duration / dt)
+        t = (torch.arange(n, dtype=torch.float64) * dt).requires_grad_(True)
+        out = fn(t)
+        if isinstance(out, tuple):
+            q, qd, qdd = (torch.as_tensor(x, dtype=torch.float64).detach() for x in out)
+            return cls(t.detach(), q, qd, qdd, float(dt))
+        q = out
+        if q.ndim != 2 or q.shape[0] != n:
+            raise ValueError(f"fn must return shape ({n}, joints), got {tuple(q.shape)}")
+        qd_cols, qdd_cols = [], []
+        for j in range(q.shape[1]):
+            (v,) = torch.autograd.grad(q[:, j].sum(), t, create_graph=True, allow_unused=True)
+            if v is None:
+                v = torch.zeros_like(t, requires_grad=True)
+            (a,) = torch.autograd.grad(v.sum(), t, retain_graph=True, allow_unused=True) if v.requires_grad else (None,)
+            qd_cols.append(v.detach())
+            qdd_cols.append(torch.zeros_like(t) if a is None else a.detach())
+        return cls(t.detach(), q.detach(), torch.stack(qd_cols, 1), torch.stack(qdd_cols, 1), float(dt))
+
+    def check_limits(self, limits: Sequence[tuple[float, float]]) -> None:
+        """Raise ``ValueError`` naming the first joint that leaves its (lower, upper) range."""
+        if len(limits) != self.n_joints:
+            raise ValueError(f"{len(limits)} limits for a {self.n_joints}-joint trajectory")
+        for j, (lo, hi) in enumerate(limits):
+            qmin, qmax = self.q[:, j].min().item(), self.q[:, j].max().item()
+            if qmin < lo or qmax > hi:
+                raise ValueError(f"joint {j + 1} spans [{qmin:.3f}, {qmax:.3f}] rad, outside [{lo:.3f}, {hi:.3f}]")
+
+    def perturbed(self, offset: torch.Tensor) -> Trajectory:
+        """The trajectory shifted by constant joint offsets (rad), shape (n,)."""
+        offset = torch.as_tensor(offset, dtype=torch.float64)
+        return Trajectory(self.t, self.q + offset, self.qd, self.qdd, self.dt)
+
+
+def multisine(
+    centre: Sequence[float],
+    amplitudes: Sequence[Sequence[float]],
+    phases: Sequence[Sequence[float]],
+    period: float,
+    duration: float,
+    dt: float,
+) -> Trajectory:
+    """q_j(t) = centre_j + sum_h a_jh sin(2 pi (h+1) t / period + phi_jh), exact derivatives.
+
+    Periodic in ``period``; if ``duration`` is a multiple of it, a repetition ends where
+    the next starts, with position, velocity and acceleration continuous.
+    """
+    n = len(centre)
+    if len(amplitudes) != n or len(phases) != n:
+        raise ValueError("centre, amplitudes and phases must have one entry per joint")
+    if not (math.isfinite(period) and period > 0):
+        raise ValueError(f"period must be positive, got {period!r}")
+
+    def fn(t):
+        t = t.detach()
+        q, qd, qdd = [], [], []
+        for j in range(n):
+            qj = torch.full_like(t, float(centre[j]))
+            vj, aj = torch.zeros_like(t), torch.zeros_like(t)
+            for h, (a, ph) in enumerate(zip(amplitudes[j], phases[j], strict=True)):
+                w = 2.0 * math.pi * (h + 1) / period
+                qj = qj + a * torch.sin(w * t + ph)
+                vj = vj + a * w * torch.cos(w * t + ph)
+                aj = aj - a * w * w * torch.sin(w * t + ph)
+            q.append(qj)
+            qd.append(vj)
+            qdd.append(aj)
+        return torch.stack(q, 1), torch.stack(qd, 1), torch.stack(qdd, 1)
+
+    return Trajectory.from_function(fn, duration, dt)
+
+
+def training_pattern(dt: float = 0.01) -> Trajectory:
+    """The default 6 s training movement: all three joints, three or four harmonics each.
+
+    Several harmonics per joint keep the Table-1 regressor well conditioned
+    (REFERENCE section 3b); a pure sinusoid would leave some weights unexcited.
+    Joint 2 swings about 0.6 rad from the vertical so that gravity loads it.
+    """
+    return multisine(
+        centre=(0.0, 0.6, 0.9),
+        amplitudes=((0.6, 0.3, 0.15), (0.5, 0.25, 0.12, 0.06), (0.5, 0.25, 0.1)),
+        phases=((0.0, 1.3, 2.1), (0.4, 2.0, 0.7, 1.9), (1.1, 0.2, 2.8)),
+        period=6.0,
+        duration=6.0,
+        dt=dt,
+    )
+
+
+def test_pattern(dt: float = 0.01) -> Trajectory:
+    """The default test movement: a different shape, about twice as fast (3 s period,
+    shown twice in 6 s; RMS joint speeds 1.8-1.9 times the training pattern's)."""
+    return multisine(
+        centre=(0.3, 0.5, 1.0),
+        amplitudes=((0.7, 0.25), (0.5, 0.25, 0.1), (0.5, 0.25)),
+        phases=((2.0, 0.5), (1.5, 0.3, 2.5), (0.3, 1.7)),
+        period=3.0,
+        duration=6.0,
+        dt=dt,
+    )

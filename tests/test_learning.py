@@ -1,0 +1,157 @@
+import json
+
+import pytest
+import torch
+
+import felnn
+from felnn import BasisInverseDynamics, ExperimentConfig, FELOptimizer, PDController, PumaPlant
+from felnn.cli import main as cli_main
+
+
+def _weight_error(model, truth):
+    return sum(((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, truth)) / 3
+
+
+def test_pd_only_run_is_periodic_and_deterministic(plant):
+    tr = felnn.training_pattern()
+    h1 = felnn.run(plant, None, PDController(60, 1.2), tr, 3)
+    h2 = felnn.run(plant, None, PDController(60, 1.2), tr, 3)
+    assert h1.mse.shape == (3, 3) and torch.equal(h1.mse, h2.mse)
+    assert (h1.ms_ff == 0).all() and torch.allclose(h1.ms_total, h1.ms_fb)
+
+
+def test_learning_moves_weights_toward_truth_and_cuts_mse():
+    """A short run with a fast time constant on the persistently exciting pattern."""
+    plant = PumaPlant()
+    model = BasisInverseDynamics()
+    opt = FELOptimizer(model.parameters(), tau=20.0)
+    truth = plant.true_weights()
+    e0 = _weight_error(model, truth)
+    h = felnn.run(plant, model, PDController(60, 1.2), felnn.training_pattern(), 12, opt)
+    assert h.stopped is None
+    assert _weight_error(model, truth) < 0.8 * e0
+    assert h.mse[-1, 1] < 0.5 * h.mse[0, 1]
+    assert h.ms_fb[-1, 1] < h.ms_fb[0, 1] and h.ms_ff[-1, 1] > h.ms_ff[0, 1]
+    plant.close()
+
+
+def test_run_validates_inputs(plant):
+    tr = felnn.training_pattern()
+    two_joint = felnn.Trajectory.from_arrays(tr.q[:, :2], tr.qd[:, :2], tr.qdd[:, :2], tr.dt)
+    with pytest.raises(ValueError, match="2 joints"):
+        felnn.run(plant, None, PDController(1, 1), two_joint, 1)
+    with pytest.raises(ValueError, match="repetitions"):
+        felnn.run(plant, None, PDController(1, 1), tr, 0)
+
+
+def test_divergence_stops_cleanly_without_nans():
+    plant = PumaPlant()
+    model = BasisInverseDynamics()
+    opt = FELOptimizer(model.parameters(), tau=1e-4)  # far too fast: unstable
+    h = felnn.run(plant, model, PDController(60, 1.2), felnn.training_pattern(), 20, opt)
+    assert h.stopped is not None and ("diverged" in h.stopped or "non-finite" in h.stopped)
+    assert torch.isfinite(h.mse).all()
+    plant.close()
+
+
+def test_mlp_general_path_runs(plant):
+    torch.manual_seed(0)
+    model = felnn.MLPInverseDynamics(hidden=8)
+    opt = FELOptimizer(model.parameters(), tau=10.0)
+    h = felnn.run(plant, model, PDController(60, 1.2), felnn.training_pattern(), 1, opt)
+    assert h.mse.shape == (1, 3) and (h.ms_ff[0] > 0).all()
+
+
+def test_fast_and_general_paths_agree_on_the_plant():
+    tr = felnn.training_pattern()
+    out = []
+    for fast in (True, False):
+        plant = PumaPlant()
+        m = BasisInverseDynamics()
+        felnn.run(plant, m, PDController(60, 1.2), tr, 2, FELOptimizer(m.parameters(), tau=100.0), fast=fast)
+        out.append([w.detach().clone() for w in m.weights])
+        plant.close()
+    assert all(torch.equal(a, b) for a, b in zip(*out))
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(ValueError, match="unknown config key.*'gain'"):
+        ExperimentConfig.from_dict({"gain": 3})
+    with pytest.raises(ValueError, match="unknown preset 'exp9'"):
+        ExperimentConfig.preset("exp9")
+    with pytest.raises(ValueError, match="tau must be positive, got -3"):
+        ExperimentConfig.preset("exp1", tau=-3.0)
+    assert ExperimentConfig.preset("exp4").payload_at == 150
+    assert ExperimentConfig.preset("exp3").kp == 20.0
+
+
+def test_cli_rejects_negative_tau(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["run", "exp1", "--tau", "-5"])
+    assert "-5" in capsys.readouterr().err
+
+
+def _tags(logdir):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
+
+
+@pytest.mark.parametrize("preset", ["exp1", "exp2", "exp3", "exp4"])
+def test_smoke_every_preset_through_the_cli(tmp_path, preset, capsys):
+    args = ["run", preset, "--repetitions", "3", "--logdir", str(tmp_path), "--quiet"]
+    if preset == "exp4":
+        args += ["--payload-at", "2"]
+    assert cli_main(args) == 0
+    out = tmp_path / preset
+    res = json.loads((out / "results.json").read_text())
+    assert res["repetitions_done"] == 3 and len(res["weights"]) == 43
+    scalars, images = _tags(out)
+    expected = {f"tracking/mse_joint{j}" for j in (1, 2, 3)} | {"voltage/ms_ff", "voltage/ms_fb", "voltage/ms_total"}
+    expected |= {f"weights/joint{j}/{k}" for j, n in ((1, 17), (2, 16), (3, 10)) for k in range(1, n + 1)}
+    assert expected <= scalars
+    for name in ("mse", "fig8_training", "fig9_voltages", "fig10_test", "fig12_mean_squares"):
+        assert (out / f"{name}.png").exists()
+        assert f"figures/{name}" in images
+    if preset == "exp4":
+        assert (out / "fig11_payload.png").exists() and "payload" in res
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["next_repetition"] == 3
+
+
+def test_checkpoint_resume_equals_uninterrupted_run(tmp_path, monkeypatch):
+    import felnn.experiments as ex
+
+    cfg = dict(repetitions=5, checkpoint_every=2, figures=False, tau=100.0)
+    full = ex.run_experiment(ExperimentConfig.preset("exp4", logdir=str(tmp_path / "a"), payload_at=3, **cfg))
+
+    real_run, calls = ex.run, {"n": 0}
+
+    def interrupting_run(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:  # call 1 is the test-pattern evaluation: this is repetition 2
+            raise KeyboardInterrupt
+        return real_run(*a, **k)
+
+    config_b = ExperimentConfig.preset("exp4", logdir=str(tmp_path / "b"), payload_at=3, **cfg)
+    monkeypatch.setattr(ex, "run", interrupting_run)
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_experiment(config_b)
+    ck = torch.load(tmp_path / "b" / "exp4" / "checkpoint.pt", weights_only=True)
+    assert ck["next_repetition"] == 2
+    monkeypatch.setattr(ex, "run", real_run)
+    resumed = ex.run_experiment(config_b)
+    assert resumed["mse_joint2"] == full["mse_joint2"]
+    assert resumed["ms_fb"] == full["ms_fb"]
+    assert [w["learned"] for w in resumed["weights"]] == [w["learned"] for w in full["weights"]]
+    assert resumed["test_mse_after"] == full["test_mse_after"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["exp1", "exp2", "exp3", "exp4"])
+def test_full_length_experiment(tmp_path, preset):
+    res = felnn.run_experiment(ExperimentConfig.preset(preset, logdir=str(tmp_path)))
+    assert res["repetitions_done"] == 300 and res["stopped"] is None
+    assert res["mse_last"][1] < res["mse_first"][1]
