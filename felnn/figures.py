@@ -22,13 +22,16 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def trajectory_figure(traces_before: dict, traces_after: dict, title: str, path: Path) -> Path:
-    """Desired (dashed) and realized (solid) angles, before and after (Figs. 8 and 10)."""
+def trajectory_figure(
+    traces_before: dict,
+    traces_after: dict,
+    title: str,
+    path: Path,
+    labels: tuple[str, str] = ("(a) before learning", "(b) after learning"),
+) -> Path:
+    """Desired (chain) and realized (solid) angles, before and after (Figs. 8 and 10)."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
-    for ax, tr, label in (
-        (axes[0], traces_before, "(a) before learning"),
-        (axes[1], traces_after, "(b) after learning"),
-    ):
+    for ax, tr, label in ((axes[0], traces_before, labels[0]), (axes[1], traces_after, labels[1])):
         t = tr["t"]
         for j in range(tr["q"].shape[1]):
             (line,) = ax.plot(t, tr["q"][:, j], label=f"{_JOINTS[j]}")
