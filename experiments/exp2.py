@@ -1,21 +1,14 @@
 """Experiment II: Table-2 time constants, Kp = 60, Kd = 1.2.
 
-    python experiments/exp2.py [--repetitions N] [--logdir DIR]
+    python experiments/exp2.py [--repetitions N] [--logdir DIR] [--model basis|mlp] [--tau T]
 
-The same as `felnn run exp2`; outputs go to <logdir>/exp2 (TensorBoard, figures,
+The same as `felnn run exp2` (the preset is `felnn.ExperimentConfig.preset("exp2")`,
+and the same options apply); outputs go to <logdir>/exp2 (TensorBoard, figures,
 results.json, checkpoint.pt).
 """
 
-import argparse
-import json
+import sys
 
-import felnn
+from felnn.cli import main
 
-ap = argparse.ArgumentParser()
-ap.add_argument("--repetitions", type=int, default=300)
-ap.add_argument("--logdir", default="runs")
-args = ap.parse_args()
-
-config = felnn.ExperimentConfig.preset("exp2", repetitions=args.repetitions, logdir=args.logdir)
-results = felnn.run_experiment(config, progress=True)
-print(json.dumps({k: results[k] for k in ("mse_first", "mse_last", "mse_ratio")}, indent=1))
+sys.exit(main(["run", "exp2", *sys.argv[1:]]))

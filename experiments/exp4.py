@@ -1,21 +1,14 @@
 """Experiment IV: as II, with a 315 g payload attached at 15 minutes.
 
-    python experiments/exp4.py [--repetitions N] [--logdir DIR]
+    python experiments/exp4.py [--repetitions N] [--logdir DIR] [--model basis|mlp] [--tau T]
 
-The same as `felnn run exp4`; outputs go to <logdir>/exp4 (TensorBoard, figures,
+The same as `felnn run exp4` (the preset is `felnn.ExperimentConfig.preset("exp4")`,
+and the same options apply); outputs go to <logdir>/exp4 (TensorBoard, figures,
 results.json, checkpoint.pt).
 """
 
-import argparse
-import json
+import sys
 
-import felnn
+from felnn.cli import main
 
-ap = argparse.ArgumentParser()
-ap.add_argument("--repetitions", type=int, default=300)
-ap.add_argument("--logdir", default="runs")
-args = ap.parse_args()
-
-config = felnn.ExperimentConfig.preset("exp4", repetitions=args.repetitions, logdir=args.logdir)
-results = felnn.run_experiment(config, progress=True)
-print(json.dumps({k: results[k] for k in ("mse_first", "mse_last", "mse_ratio")}, indent=1))
+sys.exit(main(["run", "exp4", *sys.argv[1:]]))

@@ -132,9 +132,13 @@ class FELController:
         self._queue.append(v_fb)
         return self._queue.pop(0)
 
+    def feedback_voltage(self, q_d: list[float], qd_d: list[float], q_measured: list[float]) -> list[float]:
+        """V_f that reaches the motor this period (after the delay), on Python floats."""
+        return self.delayed(self.feedback.compute(q_d, qd_d, q_measured))
+
     def __call__(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor, q_measured: torch.Tensor):
         """Returns (V, V_i, V_f), each float64 of shape (n,), for one sample (n,)."""
-        v_fb = torch.tensor(self.delayed(self.feedback.compute(q_d.tolist(), qd_d.tolist(), q_measured.tolist())))
+        v_fb = torch.tensor(self.feedback_voltage(q_d.tolist(), qd_d.tolist(), q_measured.tolist()))
         if self.model is None:
             v_i = torch.zeros_like(v_fb)
         else:

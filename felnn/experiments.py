@@ -13,7 +13,7 @@ import json
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -83,7 +83,6 @@ class ExperimentConfig:
     feedback_delay: int = 0
     velocity: str = "difference"
     figures: bool = True
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("kp", "kd"):
@@ -327,7 +326,7 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
             bar.close()
     wall = time.perf_counter() - t0
 
-    results = _results(config, model, plant, history, extra, test, wall)
+    results = _results(config, model, plant, history, extra, train, test, wall)
     test_traces = results.pop("_test_traces", None)
     if config.figures:
         paths = figures.experiment_figures(config, history, results, test_traces)
@@ -343,7 +342,7 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     return results
 
 
-def _results(config, model, plant, history: History, extra, test, wall) -> dict:
+def _results(config, model, plant, history: History, extra, train, test, wall) -> dict:
     mse, ff, fb = history.mse, history.ms_ff, history.ms_fb
     res = {
         "config": config.to_dict(),
@@ -375,6 +374,5 @@ def _results(config, model, plant, history: History, extra, test, wall) -> dict:
         truth = plant.true_weights()
         res["weight_rel_error"] = _relative_weight_error(model, truth)
         res["weights"] = weight_report(model, truth)
-        train = _TRAJECTORIES[config.train](config.control_dt)
         res["contributions_joint1"] = model.contributions(train.q, train.qd, train.qdd)[0].tolist()
     return res

@@ -1,7 +1,7 @@
 """The learning loop: the plant repeats a desired trajectory while the model learns.
 
 ``run`` is plant-agnostic: it drives anything with ``reset``, ``step`` (or the faster
-``step_list``) and ``control_dt``. It uses only the desired trajectory, the measured
+``step_list``), ``measure`` (to continue without a reset) and ``control_dt``. It uses only the desired trajectory, the measured
 angles and the feedback voltage.
 """
 
@@ -207,10 +207,7 @@ def run(
         q = plant.reset(trajectory.q[0], trajectory.qd[0]).tolist()
         ctrl.reset(q)
     else:
-        q = plant.state()[0].tolist() if step_list is None else list(plant.get_state()["q"])
-        if getattr(plant, "encoder_resolution", None):
-            res = plant.encoder_resolution
-            q = [round(a / res) * res for a in q]
+        q = plant.measure().tolist()
 
     hist = History()
     inv_n = 1.0 / n_samples
@@ -225,7 +222,7 @@ def run(
             tr_q, tr_ff, tr_fb, tr_v = [], [], [], []
         for k in range(n_samples):
             qdk = qd_list[k]
-            v_fb = ctrl.delayed(ctrl.feedback.compute(qdk, vd_list[k], q))
+            v_fb = ctrl.feedback_voltage(qdk, vd_list[k], q)
             if model is None:
                 v_ff = zeros
             elif use_fast:

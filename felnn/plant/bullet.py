@@ -42,7 +42,6 @@ class BulletSim:
         self.body = c.loadURDF(str(path), useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
         n_joints = c.getNumJoints(self.body)
         self.movable = [j for j in range(n_joints) if c.getJointInfo(self.body, j)[2] == pybullet.JOINT_REVOLUTE]
-        self.link_index = {c.getJointInfo(self.body, j)[12].decode(): j for j in range(n_joints)}
         # Pitfall 1: the default velocity motors hold every joint in place.
         c.setJointMotorControlArray(
             self.body, self.movable, pybullet.VELOCITY_CONTROL, forces=[0.0] * len(self.movable)

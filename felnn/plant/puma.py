@@ -138,25 +138,31 @@ class PumaPlant:
         self._states = None
         self._steps = 0
         self._last_list = [0.0, 0.0, 0.0]
-        return self._measure(qv)
+        return torch.tensor(self._quantize(qv), dtype=torch.float64)
+
+    def _read_states(self):
+        # The read that ended the last control period is still current.
+        return self._states if self._states is not None else self._sim.get_states()
 
     def state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The true joint angles (rad) and velocities (rad/s), each float64 of shape (3,)."""
-        states = self._states if self._states is not None else self._sim.get_states()
+        states = self._read_states()
         return (
             torch.tensor([s[0] for s in states], dtype=torch.float64),
             torch.tensor([s[1] for s in states], dtype=torch.float64),
         )
 
-    def _measure(self, q: list[float]) -> torch.Tensor:
+    def measure(self) -> torch.Tensor:
+        """The measured joint angles now (rad), after encoder quantization, shape (3,)."""
+        return torch.tensor(self._quantize([s[0] for s in self._read_states()]), dtype=torch.float64)
+
+    def _quantize(self, q: list[float]) -> list[float]:
         res = self.encoder_resolution
-        if res is not None:
-            q = [round(a / res) * res for a in q]
-        return torch.tensor(q, dtype=torch.float64)
+        return q if res is None else [round(a / res) * res for a in q]
 
     def get_state(self) -> dict:
         """Everything needed to continue the simulation exactly: plain data only."""
-        states = self._states if self._states is not None else self._sim.get_states()
+        states = self._read_states()
         return {
             "q": [s[0] for s in states],
             "qd": [s[1] for s in states],
@@ -175,21 +181,13 @@ class PumaPlant:
         self._last_list = list(state["last_voltage"])
 
     # ------------------------------------------------------------------ stepping
-    def saturate(self, voltage) -> list[float]:
-        """Clip a voltage vector to the amplifier limits; returns Python floats."""
-        v = _as_vector("voltage", voltage, 3)
-        return [min(max(x, -lim), lim) for x, lim in zip(v, self._vmax, strict=True)]
-
     def step(self, voltage) -> torch.Tensor:
         """Hold ``voltage`` (V, shape (3,)) for one control period; return measured angles.
 
         The voltage saturates at each motor's limit. Physics runs ``control_dt /
         physics_dt`` steps of semi-implicit Euler.
         """
-        v0, v1, v2 = self.saturate(voltage)
-        self._last_list = [v0, v1, v2]
-        q = self._advance(v0, v1, v2, self._n_sub)
-        return self._measure(q)
+        return torch.tensor(self.step_list(_as_vector("voltage", voltage, 3)), dtype=torch.float64)
 
     @property
     def last_voltage(self) -> torch.Tensor:
@@ -204,9 +202,7 @@ class PumaPlant:
             raise ValueError(f"voltage must be finite, got {voltage!r}")
         v0, v1, v2 = (min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True))
         self._last_list = [v0, v1, v2]
-        q = self._advance(v0, v1, v2, self._n_sub)
-        res = self.encoder_resolution
-        return q if res is None else [round(a / res) * res for a in q]
+        return self._quantize(self._advance(v0, v1, v2, self._n_sub))
 
     def _advance(self, v0: float, v1: float, v2: float, n: int) -> list[float]:
         # Everything here is Python floats: for 3x3 work that beats any array call.

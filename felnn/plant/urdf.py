@@ -68,8 +68,8 @@ def chain_to_urdf(chain: Chain, name: str = "puma260", limits=None) -> str:
             f"  </joint>\n"
         )
         for extra in extras:
-            # Each extra body sits at its own frame origin so that changing its mass in
-            # place (a payload) keeps it a point mass at the same place.
+            # Each extra body gets its own frame at its centre of mass, so a point mass
+            # (the hand, a payload) stays a point mass at that place.
             parts.append(_link(type(extra)(extra.name, extra.mass, (0.0, 0.0, 0.0), extra.inertia)))
             parts.append(
                 f'  <joint name="{extra.name}_fixed" type="fixed">\n'
