@@ -201,6 +201,15 @@ def weight_report(model, true_weights) -> list[dict]:
     return rows
 
 
+def _weights_markdown(rows: list[dict]) -> str:
+    """The learned weights beside the true ones, as a Markdown table."""
+    lines = ["| joint | k | subsystem | learned | true | rel. error |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        err = "-" if r["rel_error"] is None else f"{r['rel_error']:.3f}"
+        lines.append(f"| {r['joint']} | {r['k']} | `{r['name']}` | {r['learned']:.5g} | {r['true']:.5g} | {err} |")
+    return "\n".join(lines) + "\n"
+
+
 def _relative_weight_error(model, true_weights) -> list[float]:
     return [((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, true_weights, strict=True)]
 
@@ -338,6 +347,8 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     writer.add_hparams(hparams, metrics, run_name=".")
     writer.close()
     (out / "results.json").write_text(json.dumps(results, indent=1))
+    if "weights" in results:
+        (out / "weights.md").write_text(_weights_markdown(results["weights"]))
     plant.close()
     return results
 

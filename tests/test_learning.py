@@ -117,6 +117,7 @@ def test_smoke_every_preset_through_the_cli(tmp_path, preset, capsys):
         assert f"figures/{name}" in images
     if preset == "exp4":
         assert (out / "fig11_payload.png").exists() and "payload" in res
+    assert (out / "weights.md").read_text().count("\n") == 2 + 43
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["next_repetition"] == 3
 
