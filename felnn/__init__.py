@@ -4,18 +4,19 @@ Reproduces Miyamoto, Kawato, Setoyama & Suzuki (1988) on a simulated PUMA 260.
 """
 
 from felnn.control import FELController, PDController
-from felnn.experiments import ExperimentConfig, run_experiment
+from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
 from felnn.features import table1_features
 from felnn.learning import History, run
 from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
-from felnn.optim import FELOptimizer, fel_backward
+from felnn.optim import RULES, FELOptimizer, NLMSOptimizer, RLSOptimizer, fel_backward, make_optimizer
 from felnn.plant import LinkParams, MotorParams, Puma260Params, PumaPlant
-from felnn.trajectory import Trajectory, multisine, test_pattern, training_pattern
+from felnn.trajectory import Trajectory, exciting_pattern, multisine, test_pattern, training_pattern
 
 __version__ = "0.1.0"
 
 __all__ = [
     "MODELS",
+    "RULES",
     "BasisInverseDynamics",
     "ExperimentConfig",
     "FELController",
@@ -24,13 +25,18 @@ __all__ = [
     "LinkParams",
     "MLPInverseDynamics",
     "MotorParams",
+    "NLMSOptimizer",
     "PDController",
     "Puma260Params",
     "PumaPlant",
+    "RLSOptimizer",
     "Table1Basis",
     "Trajectory",
+    "exciting_pattern",
     "fel_backward",
+    "make_learning_rule",
     "make_model",
+    "make_optimizer",
     "multisine",
     "run",
     "run_experiment",

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from felnn.experiments import ExperimentConfig, run_experiment
+from felnn.experiments import CONFIG_RULES, ExperimentConfig, run_experiment
 
 _PRESETS = ("exp1", "exp2", "exp3", "exp4")
 
@@ -23,6 +23,17 @@ def _tau(text: str):
     return value
 
 
+def _setting(text: str) -> tuple[str, object]:
+    """``key=value`` with value parsed as JSON when it can be (numbers, null, lists)."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--set takes key=value, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="felnn", description="Feedback-error-learning experiments (Miyamoto et al. 1988)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -33,6 +44,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--name", help="run name (default: the preset)")
     r.add_argument("--model", choices=("basis", "mlp"))
     r.add_argument("--tau", type=_tau, help="time constant (s) or 'table2'")
+    r.add_argument("--rule", choices=CONFIG_RULES, help="learning rule (default paper)")
+    r.add_argument("--train", choices=("training", "exciting", "test"), help="training trajectory")
+    r.add_argument(
+        "--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+        help="any ExperimentConfig field, e.g. --set rls_forgetting=0.999 (repeatable)",
+    )  # fmt: skip
     r.add_argument("--seed", type=int)
     r.add_argument("--payload-at", type=int, dest="payload_at")
     r.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
@@ -47,9 +64,11 @@ def main(argv=None) -> int:
     if args.command == "run":
         overrides = {
             k: getattr(args, k)
-            for k in ("repetitions", "logdir", "name", "model", "tau", "seed", "payload_at", "checkpoint_every")
+            for k in ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed", "payload_at",
+                      "checkpoint_every")
             if getattr(args, k) is not None
-        }
+        }  # fmt: skip
+        overrides.update(dict(args.set))
         if args.no_figures:
             overrides["figures"] = False
         try:

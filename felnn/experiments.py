@@ -21,10 +21,10 @@ import torch
 from felnn.control import FELController, PDController
 from felnn.learning import History, run
 from felnn.models import BasisInverseDynamics, make_model
-from felnn.optim import FELOptimizer
-from felnn.trajectory import Trajectory, test_pattern, training_pattern
+from felnn.optim import RULES, make_optimizer
+from felnn.trajectory import Trajectory, exciting_pattern, test_pattern, training_pattern
 
-__all__ = ["TABLE2_TAU", "ExperimentConfig", "evaluate", "run_experiment", "weight_report"]
+__all__ = ["TABLE2_TAU", "ExperimentConfig", "evaluate", "make_learning_rule", "run_experiment", "weight_report"]
 
 #: Table 2 of the paper: time constants (s) per subsystem, joints 1-3.
 TABLE2_TAU = (
@@ -33,7 +33,11 @@ TABLE2_TAU = (
     (1000.0,) * 2 + (2000.0,) + (1000.0,) * 4 + (700.0,) + (500.0,) * 2,
 )
 
-_TRAJECTORIES = {"training": training_pattern, "test": test_pattern}
+_TRAJECTORIES = {"training": training_pattern, "test": test_pattern, "exciting": exciting_pattern}
+
+#: Learning rules a config can name: the FEL family, plus Adam fed with the same
+#: feedback-voltage gradient (a documented variant, not the paper's rule).
+CONFIG_RULES = (*RULES, "adam")
 
 
 @dataclass
@@ -51,6 +55,17 @@ class ExperimentConfig:
         model: ``"basis"`` or ``"mlp"``.
         mlp_hidden: Hidden width of the MLP.
         mlp_tau: Time constant for the MLP's parameters (s); tau applies to the basis.
+        rule: Learning rule: ``"paper"`` (Eq. 2 with ``tau``), ``"normalized"`` (one
+            common ``rule_tau`` over RMS-normalized subsystems), ``"nlms"``, ``"rls"``
+            (both over normalized subsystems), or ``"adam"`` (Adam on the feedback-voltage
+            gradient). The scales are the RMS sizes over the desired training trajectory.
+        rule_tau: Common time constant (s) of the ``"normalized"`` rule.
+        nlms_mu: NLMS step size per control period.
+        nlms_eps: NLMS regularizer (units of ||f / s||^2).
+        rls_forgetting: RLS forgetting factor per control period.
+        rls_delta: RLS initial covariance (V^2 per scaled weight^2).
+        rls_max_trace: RLS covariance trace bound; None: the initial trace.
+        adam_lr: Adam learning rate.
         seed: Seed for torch and random (MLP initialization).
         logdir: Root of the outputs.
         train: Training trajectory name (``"training"`` or ``"test"``).
@@ -73,6 +88,14 @@ class ExperimentConfig:
     model: str = "basis"
     mlp_hidden: int = 64
     mlp_tau: float = 10.0
+    rule: str = "paper"
+    rule_tau: float = 3.0
+    nlms_mu: float = 0.03
+    nlms_eps: float = 1.0
+    rls_forgetting: float = 0.9995
+    rls_delta: float = 0.03
+    rls_max_trace: float | None = None
+    adam_lr: float = 1e-3
     seed: int = 0
     logdir: str = "runs"
     train: str = "training"
@@ -103,8 +126,20 @@ class ExperimentConfig:
             for j, row in enumerate(self.tau):
                 if any(not (math.isfinite(float(t)) and float(t) > 0) for t in row):
                     raise ValueError(f"tau for joint {j + 1} must be positive, got {list(row)!r}")
-        if not (math.isfinite(self.mlp_tau) and self.mlp_tau > 0):
-            raise ValueError(f"mlp_tau must be positive, got {self.mlp_tau!r}")
+        for name in ("mlp_tau", "rule_tau", "nlms_mu", "rls_delta", "adam_lr"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.rule not in CONFIG_RULES:
+            raise ValueError(f"rule must be one of {list(CONFIG_RULES)}, got {self.rule!r}")
+        if self.rule in ("nlms", "rls", "normalized") and self.model != "basis":
+            raise ValueError(f"rule {self.rule!r} needs the basis model (linear in its weights), got {self.model!r}")
+        if not (isinstance(self.rls_forgetting, (int, float)) and 0 < self.rls_forgetting <= 1):
+            raise ValueError(f"rls_forgetting must be in (0, 1], got {self.rls_forgetting!r}")
+        if not (isinstance(self.nlms_eps, (int, float)) and self.nlms_eps >= 0):
+            raise ValueError(f"nlms_eps must be non-negative, got {self.nlms_eps!r}")
+        if self.rls_max_trace is not None and not self.rls_max_trace > 0:
+            raise ValueError(f"rls_max_trace must be positive or None, got {self.rls_max_trace!r}")
         if self.payload_at is not None and not (0 <= self.payload_at):
             raise ValueError(f"payload_at must be a non-negative repetition index, got {self.payload_at!r}")
         if not (self.payload_mass >= 0 and math.isfinite(self.payload_mass)):
@@ -155,6 +190,25 @@ class ExperimentConfig:
         if [len(r) for r in rows] != list(model.sizes):
             raise ValueError(f"tau has {[len(r) for r in rows]} entries per joint, model has {list(model.sizes)}")
         return [torch.tensor([float(t) for t in r], dtype=torch.float64) for r in rows]
+
+
+def make_learning_rule(config: ExperimentConfig, model, train: Trajectory) -> torch.optim.Optimizer:
+    """The optimizer that ``config.rule`` names, for ``model`` trained on ``train``.
+
+    The normalizing scales come from the desired training trajectory only.
+    """
+    dt = config.control_dt
+    if config.rule == "adam":
+        return torch.optim.Adam(model.parameters(), lr=config.adam_lr)
+    if config.rule == "paper":
+        return make_optimizer("paper", model.parameters(), tau=config.tau_for(model), dt=dt)
+    scales = list(model.subsystem_scales(train.q, train.qd, train.qdd))
+    kwargs = {
+        "normalized": {"tau": config.rule_tau},
+        "nlms": {"mu": config.nlms_mu, "eps": config.nlms_eps},
+        "rls": {"forgetting": config.rls_forgetting, "delta": config.rls_delta, "max_trace": config.rls_max_trace},
+    }[config.rule]
+    return make_optimizer(config.rule, model.parameters(), dt=dt, scales=scales, **kwargs)
 
 
 def _seed(seed: int) -> None:
@@ -267,7 +321,7 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     test = _TRAJECTORIES[config.test](config.control_dt) if config.test else None
     plant = _make_plant(config)
     model = _make_model(config)
-    optimizer = FELOptimizer(model.parameters(), tau=config.tau_for(model), dt=config.control_dt)
+    optimizer = make_learning_rule(config, model, train)
     pd = PDController(config.kp, config.kd, config.control_dt, velocity=config.velocity)
     ctrl = FELController(model, pd, config.feedback_delay)
     history = History()
@@ -315,6 +369,8 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
             history.extend(chunk)
             rep += 1
             if chunk.stopped is not None:
+                # Keep the last good state (the start of the diverging repetition).
+                _checkpoint(ckpt_path, snapshot, history, {"config": config.to_dict(), **extra})
                 break
             snapshot = _snapshot(rep, model, optimizer, plant, ctrl)
             if rep % config.checkpoint_every == 0 or rep == config.repetitions:
@@ -337,12 +393,16 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
 
     results = _results(config, model, plant, history, extra, train, test, wall)
     test_traces = results.pop("_test_traces", None)
-    if config.figures:
+    if config.figures and len(history) > 0:
         paths = figures.experiment_figures(config, history, results, test_traces)
         for p in paths:
             figures.add_to_writer(writer, p)
         results["figures"] = [p.name for p in paths]
-    metrics = {"hparam/mse_joint2_last": results["mse_last"][1], "hparam/mse_ratio_joint2": results["mse_ratio"][1]}
+    nan = float("nan")
+    metrics = {
+        "hparam/mse_joint2_last": results["mse_last"][1] if results["mse_last"] else nan,
+        "hparam/mse_ratio_joint2": results["mse_ratio"][1] if results["mse_ratio"] else nan,
+    }
     hparams = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in config.to_dict().items()}
     writer.add_hparams(hparams, metrics, run_name=".")
     writer.close()
@@ -355,6 +415,11 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
 
 def _results(config, model, plant, history: History, extra, train, test, wall) -> dict:
     mse, ff, fb = history.mse, history.ms_ff, history.ms_fb
+    if len(history) == 0:  # diverged in the first repetition: nothing to summarize
+        return {
+            "config": config.to_dict(), "repetitions_done": 0, "stopped": history.stopped, "wall_time_s": wall,
+            "mse_joint2": [], "mse_first": None, "mse_last": None, "mse_ratio": None,
+        }  # fmt: skip
     res = {
         "config": config.to_dict(),
         "repetitions_done": len(history),

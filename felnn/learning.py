@@ -191,6 +191,11 @@ def run(
     use_fast = (
         fast and isinstance(model, BasisInverseDynamics) and (optimizer is None or isinstance(optimizer, FELOptimizer))
     )
+    if learning and getattr(optimizer, "needs_features", False) and not use_fast:
+        raise ValueError(
+            f"{type(optimizer).__name__} needs the regressor of a linear-in-weights model "
+            f"(BasisInverseDynamics) and fast=True, got {type(model).__name__}"
+        )
     if model is not None:
         if use_fast:
             with torch.no_grad():

@@ -97,6 +97,23 @@ class BasisInverseDynamics(nn.Module):
         return tuple((f * w).abs().mean(0) for f, w in zip(self.features(q_d, qd_d, qdd_d), self.weights, strict=True))
 
     @torch.no_grad()
+    def subsystem_scales(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """RMS size of each subsystem over the given inputs: the paper's normalization.
+
+        Pass a desired trajectory, or states sampled over the expected range of inputs,
+        shapes (N, n). A subsystem that is identically zero there gets scale 1, so that
+        it neither learns nor breaks the division.
+
+        Returns:
+            One positive (sizes[j],) tensor per joint, in the subsystem's own units.
+        """
+        out = []
+        for f in self.features(q_d, qd_d, qdd_d):
+            rms = f.reshape(-1, f.shape[-1]).square().mean(0).sqrt()
+            out.append(torch.where(rms > 0, rms, torch.ones_like(rms)))
+        return tuple(out)
+
+    @torch.no_grad()
     def fel_gradients_(self, features: Sequence[torch.Tensor], v_fb: Sequence[float] | torch.Tensor) -> None:
         """Set ``.grad`` to what autograd gives for ``forward_features(features)`` with
         upstream gradient ``-v_fb``: grad_j = f_j * (-V_fj).

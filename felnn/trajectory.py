@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Trajectory", "multisine", "test_pattern", "training_pattern"]
+__all__ = ["Trajectory", "exciting_pattern", "multisine", "test_pattern", "training_pattern"]
 
 
 def _check_samples(name: str, x: torch.Tensor, n: int | None = None) -> None:
@@ -194,6 +194,29 @@ def test_pattern(dt: float = 0.01) -> Trajectory:
         amplitudes=((0.7, 0.25), (0.5, 0.25, 0.1), (0.5, 0.25)),
         phases=((2.0, 0.5), (1.5, 0.3, 2.5), (0.3, 1.7)),
         period=3.0,
+        duration=6.0,
+        dt=dt,
+    )
+
+
+def exciting_pattern(dt: float = 0.01) -> Trajectory:
+    """A persistently exciting 6 s movement for identifying the weights.
+
+    Four harmonics per joint with larger swings of joints 2 and 3 than
+    :func:`training_pattern`. Found by a random search (``experiments/design_exciting.py``)
+    that minimized the condition number of the RMS-normalized Table-1 regressor Gram
+    matrix: about 450 / 410 / 80 for joints 1-3, against 5e4 / 1e4 / 120 for the
+    training pattern, with peak feedforward under 5 V and speeds about 1 rad/s RMS.
+    """
+    return multisine(
+        centre=(0.0, 0.6, 0.9),
+        amplitudes=(
+            (0.530, 0.177, 0.189, 0.303),
+            (0.760, 0.203, 0.209, 0.068),
+            (0.860, 0.282, 0.134, 0.228),
+        ),
+        phases=((3.493, 1.300, 5.410, 5.685), (0.598, 1.753, 3.464, 1.146), (3.353, 2.803, 1.931, 2.207)),
+        period=6.0,
         duration=6.0,
         dt=dt,
     )
