@@ -1,11 +1,13 @@
-"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]``."""
+"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]`` and ``felnn ablate [--quick]``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
+from felnn.ablation import CONDITIONS, LEARNERS, AblationConfig, run_ablation
 from felnn.experiments import CONFIG_RULES, ExperimentConfig, run_experiment
 
 _PRESETS = ("exp1", "exp2", "exp3", "exp4")
@@ -56,11 +58,51 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
     r.add_argument("--no-figures", action="store_true")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    a = sub.add_parser("ablate", help="every learner and baseline under Exp II/III gains, over seeds")
+    a.add_argument("--quick", action="store_true", help="the few-minute version (2 seeds, 6 + 3 repetitions)")
+    a.add_argument("--learners", type=_names, help="comma-separated subset of " + ",".join(LEARNERS))
+    a.add_argument("--conditions", type=_names, help="comma-separated subset of " + ",".join(CONDITIONS))
+    a.add_argument("--seeds", type=int)
+    a.add_argument("--repetitions", type=int)
+    a.add_argument("--payload-repetitions", type=int, dest="payload_repetitions")
+    a.add_argument("--workers", type=int, help="processes (default: all cores)")
+    a.add_argument("--logdir", help="output folder (default runs/ablation)")
+    a.add_argument("--no-cache", action="store_true", help="rerun every job")
+    a.add_argument("--quiet", action="store_true")
     return p
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def _ablate(args) -> int:
+    overrides = {
+        k: getattr(args, k)
+        for k in ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
+        if getattr(args, k) is not None
+    }
+    try:
+        config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
+    except ValueError as e:
+        print(f"felnn: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        summary = run_ablation(config, use_cache=not args.no_cache, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"\nfelnn: interrupted; finished jobs are cached in {config.logdir}/cache", file=sys.stderr)
+        return 130
+    out = Path(config.logdir)
+    print((out / "table.md").read_text())
+    print(f"{summary['jobs_run']} jobs run, {summary['jobs_reused']} reused from the cache; outputs in {out}")
+    return 0
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "ablate":
+        return _ablate(args)
     if args.command == "run":
         overrides = {
             k: getattr(args, k)

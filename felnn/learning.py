@@ -204,6 +204,11 @@ def run(
             weights = [w.detach() for w in model.weights]
             dot = torch.dot
             update = optimizer.basis_updater(list(model.weights)) if learning else None
+        elif not learning:
+            # A fixed model is a fixed function of the desired trajectory: evaluate it
+            # once, batched.
+            with torch.no_grad():
+                v_ff_all = model(trajectory.q, trajectory.qd, trajectory.qdd).to(torch.float64).tolist()
         else:
             samples = [(trajectory.q[k], trajectory.qd[k], trajectory.qdd[k]) for k in range(n_samples)]
     params = list(model.parameters()) if model is not None else []
@@ -235,9 +240,10 @@ def run(
                 v_ff = [dot(f, w).item() for f, w in zip(fk, weights, strict=True)]
                 if learning:
                     update(fk, v_fb)
+            elif not learning:
+                v_ff = v_ff_all[k]
             else:
-                with torch.set_grad_enabled(learning):
-                    v_ff_t = model(*samples[k])
+                v_ff_t = model(*samples[k])
                 v_ff = v_ff_t.detach().to(torch.float64).tolist()
                 if learning:
                     optimizer.zero_grad(set_to_none=True)

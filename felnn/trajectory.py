@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Trajectory", "exciting_pattern", "multisine", "test_pattern", "training_pattern"]
+__all__ = ["Trajectory", "exciting_pattern", "multisine", "random_multisine", "test_pattern", "training_pattern"]
 
 
 def _check_samples(name: str, x: torch.Tensor, n: int | None = None) -> None:
@@ -220,3 +220,54 @@ def exciting_pattern(dt: float = 0.01) -> Trajectory:
         duration=6.0,
         dt=dt,
     )
+
+
+def random_multisine(
+    generator: torch.Generator,
+    rms_speed: Sequence[float],
+    *,
+    centre: Sequence[float] = (0.0, 0.6, 0.9),
+    centre_spread: float = 0.2,
+    harmonics: int = 3,
+    base_period: float = 6.0,
+    speed: float = 1.0,
+    duration: float = 6.0,
+    dt: float = 0.01,
+    limits: Sequence[tuple[float, float]] | None = None,
+) -> Trajectory:
+    """A random smooth periodic movement with given RMS joint speeds, time-scaled.
+
+    The path is a multisine with ``harmonics`` harmonics per joint, random phases and
+    amplitudes falling as 1/h, centred at ``centre`` plus a uniform offset of up to
+    ``centre_spread`` rad. Amplitudes are scaled so that at ``speed`` = 1 the RMS speed
+    of joint j is ``rms_speed[j]`` (rad/s). ``speed`` = k traverses the same path k
+    times faster (period ``base_period / k``): velocities scale by k, accelerations by k^2.
+
+    Args:
+        generator: Source of randomness (the same generator state gives the same path).
+        rms_speed: Target RMS speed per joint at ``speed`` = 1 (rad/s), shape (n,).
+        limits: Optional (low, high) joint limits (rad); the path is checked against them.
+    """
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"speed must be positive, got {speed!r}")
+    if not (isinstance(harmonics, int) and harmonics > 0):
+        raise ValueError(f"harmonics must be a positive integer, got {harmonics!r}")
+    n = len(centre)
+    if len(rms_speed) != n:
+        raise ValueError(f"rms_speed has {len(rms_speed)} entries for {n} joints")
+    if any(not (math.isfinite(v) and v > 0) for v in rms_speed):
+        raise ValueError(f"rms_speed must be positive, got {list(rms_speed)!r}")
+    u = torch.rand(n, 2 * harmonics + 1, generator=generator, dtype=torch.float64).tolist()
+    centres, amps, phases = [], [], []
+    for j in range(n):
+        raw = [(0.5 + u[j][h]) / (h + 1) for h in range(harmonics)]
+        w = [2.0 * math.pi * (h + 1) / base_period for h in range(harmonics)]
+        # RMS of sum a_h w_h cos(...) over a period is sqrt(sum (a_h w_h)^2 / 2).
+        rms = math.sqrt(sum((a * wh) ** 2 for a, wh in zip(raw, w, strict=True)) / 2)
+        amps.append([a * rms_speed[j] / rms for a in raw])
+        phases.append([2.0 * math.pi * u[j][harmonics + h] for h in range(harmonics)])
+        centres.append(centre[j] + centre_spread * (2.0 * u[j][-1] - 1.0))
+    traj = multisine(centres, amps, phases, base_period / speed, duration, dt)
+    if limits is not None:
+        traj.check_limits(limits)
+    return traj

@@ -56,18 +56,36 @@ class Chain:
         return len(self.axes)
 
 
-def puma260_chain(params: Puma260Params, payload: float = 0.0) -> Chain:
-    """The 3-DOF PUMA 260 chain, with an optional point-mass payload at the hand (kg)."""
+def puma260_chain(params: Puma260Params, payload: float = 0.0, dof: int = 3) -> Chain:
+    """The PUMA 260 chain, with an optional point-mass payload (kg).
+
+    ``dof=3``: the basal three joints, the wrist lumped as a point mass at the hand,
+    where the payload goes. ``dof=6``: with the spherical wrist (joints 4-6 at the wrist
+    centre); the payload sits at the flange.
+    """
     if not payload >= 0.0:
         raise ValueError(f"payload mass must be non-negative, got {payload!r}")
+    if dof not in (3, 6):
+        raise ValueError(f"dof must be 3 or 6, got {dof!r}")
     p = params
     turret = Body("turret", p.turret_mass, (0.0, 0.0, 0.5 * p.shoulder_height), (p.turret_inertia,) * 3)
     ua, fa = p.upper_arm_link, p.forearm_link
     upper = Body("upper_arm", ua.mass, (0.0, ua.com_axis, ua.com_along), ua.inertia)
     fore = Body("forearm", fa.mass, (0.0, fa.com_axis, fa.com_along), fa.inertia)
-    hand = Body("hand", p.hand_mass + payload, (0.0, 0.0, p.forearm), (_HAND_INERTIA,) * 3)
+    origins = ((0.0, 0.0, 0.0), (0.0, 0.0, p.shoulder_height), (0.0, p.shoulder_offset, p.upper_arm))
+    axes = ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0))
+    if dof == 3:
+        hand = Body("hand", p.hand_mass + payload, (0.0, 0.0, p.forearm), (_HAND_INERTIA,) * 3)
+        return Chain(origins=origins, axes=axes, bodies=((turret,), (upper,), (fore, hand)))
+    wrist = [
+        Body(name, w.mass, (0.0, w.com_axis, w.com_along), w.inertia)
+        for name, w in zip(("wrist_roll", "wrist_pitch", "flange"), p.wrist_links, strict=True)
+    ]
+    last = (wrist[2],)
+    if payload > 0.0:
+        last += (Body("payload", payload, (0.0, 0.0, p.flange), (_HAND_INERTIA,) * 3),)
     return Chain(
-        origins=((0.0, 0.0, 0.0), (0.0, 0.0, p.shoulder_height), (0.0, p.shoulder_offset, p.upper_arm)),
-        axes=((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0)),
-        bodies=((turret,), (upper,), (fore, hand)),
+        origins=(*origins, (0.0, 0.0, p.forearm), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        axes=(*axes, (0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+        bodies=((turret,), (upper,), (fore,), (wrist[0],), (wrist[1],), last),
     )

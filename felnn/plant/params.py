@@ -160,7 +160,16 @@ class Puma260Params:
             published set violates the triangle inequality of a rigid body, which
             PyBullet would accept but no body has. Centre of mass positions are
             assumptions.
-        hand_mass: Wrist and flange, lumped as a point mass at the hand (kg). Assumption.
+        hand_mass: Wrist and flange, lumped as a point mass at the hand (kg), in the
+            3-DOF arm. Assumption.
+        wrist_links: Links 4-6 of the 6-DOF arm (``PumaPlant(dof=6)``), which replace the
+            hand point mass: scaled PUMA 560 masses (0.34, 0.35, 0.09 kg) and inertias;
+            centres of mass are assumptions (link 4's is off its roll axis by 5 mm so
+            that gravity loads joint 4). Joint 4 rolls about the forearm (z'), joint 5
+            pitches (y'), joint 6 rolls (z'), all at the wrist centre.
+        flange: Wrist centre to the flange, where the 6-DOF payload sits (m). Assumption.
+        wrist_motors: Motors of joints 4-6; gear ratios of the PUMA 560 wrist (76, 72, 76).
+        wrist_limits: Joint limits of joints 4-6 (rad). Assumption.
         motors: One motor per joint. Gear ratios 62, 75 and 50 lie inside the
             paper's 30-100 range. Assumption.
         coulomb_width: Width v_s of the smooth Coulomb sign tanh(qd / v_s) (rad/s).
@@ -198,6 +207,28 @@ class Puma260Params:
     motors: tuple[MotorParams, MotorParams, MotorParams] = field(
         default_factory=lambda: (_motor(62.0), _motor(75.0), _motor(50.0))
     )
+    wrist_links: tuple[LinkParams, LinkParams, LinkParams] = field(
+        default_factory=lambda: (
+            LinkParams(
+                mass=0.34 * _S3, com_along=-0.010, com_axis=0.005, inertia=(1.8e-3 * _S5, 1.3e-3 * _S5, 1.8e-3 * _S5)
+            ),
+            LinkParams(
+                mass=0.35 * _S3, com_along=0.010, com_axis=0.0, inertia=(0.3e-3 * _S5, 0.4e-3 * _S5, 0.3e-3 * _S5)
+            ),
+            LinkParams(
+                mass=0.09 * _S3, com_along=0.030, com_axis=0.0, inertia=(0.15e-3 * _S5, 0.15e-3 * _S5, 0.04e-3 * _S5)
+            ),
+        )
+    )
+    flange: float = 0.040
+    wrist_motors: tuple[MotorParams, MotorParams, MotorParams] = field(
+        default_factory=lambda: (_motor(76.0), _motor(72.0), _motor(76.0))
+    )
+    wrist_limits: tuple[tuple[float, float], ...] = (
+        (-math.radians(150.0), math.radians(150.0)),
+        (-math.radians(120.0), math.radians(120.0)),
+        (-math.radians(150.0), math.radians(150.0)),
+    )
     coulomb_width: float = 0.05
     gravity: float = 9.81
     joint_limits: tuple[tuple[float, float], ...] = (
@@ -211,6 +242,9 @@ class Puma260Params:
             _check_finite(name, getattr(self, name), positive=True)
         _check_finite("shoulder_offset", self.shoulder_offset)
         _check_finite("coulomb_width", self.coulomb_width, positive=True)
+        _check_finite("flange", self.flange, nonneg=True)
+        if len(self.wrist_links) != 3 or len(self.wrist_motors) != 3 or len(self.wrist_limits) != 3:
+            raise ValueError("wrist_links, wrist_motors and wrist_limits must each hold 3 entries")
         _check_finite("gravity", self.gravity, nonneg=True)
         if len(self.motors) != 3:
             raise ValueError(f"motors must hold 3 MotorParams, got {len(self.motors)}")
@@ -220,6 +254,14 @@ class Puma260Params:
     @property
     def dof(self) -> int:
         return 3
+
+    def motors_for(self, dof: int) -> tuple[MotorParams, ...]:
+        """The motors of the 3- or 6-DOF arm."""
+        return self.motors if dof == 3 else (*self.motors, *self.wrist_motors)
+
+    def limits_for(self, dof: int) -> tuple[tuple[float, float], ...]:
+        """The joint limits of the 3- or 6-DOF arm (rad)."""
+        return self.joint_limits if dof == 3 else (*self.joint_limits, *self.wrist_limits)
 
     def replace(self, **changes) -> Puma260Params:
         """A copy with some fields changed (``dataclasses.replace``), validated again."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from felnn.plant.bullet import BulletSim
@@ -60,7 +61,8 @@ class PumaPlant:
         control_dt: Control period, the zero-order-hold interval of the voltage (s).
             Must be an integer multiple of ``physics_dt``. 10 ms by default, as in the paper.
         encoder_resolution: If given, measured angles are rounded to this many rad.
-        dof: Number of joints; only 3 is implemented.
+        dof: 3 (the basal joints, the paper's arm) or 6 (with the spherical wrist of
+            ``Puma260Params.wrist_links``; true weights from :mod:`felnn.symbolic`).
 
     Attributes:
         params: The parameters.
@@ -78,9 +80,10 @@ class PumaPlant:
         encoder_resolution: float | None = None,
         dof: int = 3,
     ) -> None:
-        if dof != 3:
-            raise ValueError(f"only dof=3 is implemented, got dof={dof!r}")
+        if dof not in (3, 6):
+            raise ValueError(f"dof must be 3 or 6, got dof={dof!r}")
         self.params = params if params is not None else Puma260Params()
+        self._dof = dof
         if not (math.isfinite(physics_dt) and physics_dt > 0):
             raise ValueError(f"physics_dt must be positive, got {physics_dt!r}")
         if not (math.isfinite(control_dt) and control_dt > 0):
@@ -95,11 +98,12 @@ class PumaPlant:
         self.encoder_resolution = encoder_resolution
         self._n_sub = n_sub
         self.payload = 0.0
-        self._chain = puma260_chain(self.params)
-        self._sim = BulletSim(
-            chain_to_urdf(self._chain, limits=self.params.joint_limits), physics_dt, self.params.gravity
-        )
-        m = self.params.motors
+        self._chain = puma260_chain(self.params, dof=dof)
+        self._limits = self.params.limits_for(dof)
+        self._motors = self.params.motors_for(dof)
+        self._sim = BulletSim(chain_to_urdf(self._chain, limits=self._limits), physics_dt, self.params.gravity)
+        self._basis = None
+        m = self._motors
         self._vmax = [mm.voltage_limit for mm in m]
         self._arm = [mm.armature for mm in m]
         self._visc = [mm.viscous for mm in m]
@@ -108,17 +112,17 @@ class PumaPlant:
         self._inv_width = 1.0 / self.params.coulomb_width
         self._steps = 0
         self._states = None
-        self._last_list = [0.0, 0.0, 0.0]
+        self._last_list = [0.0] * dof
         self.reset()
 
     def _new_sim(self) -> BulletSim:
-        urdf = chain_to_urdf(self._chain, limits=self.params.joint_limits)
+        urdf = chain_to_urdf(self._chain, limits=self._limits)
         return BulletSim(urdf, self.physics_dt, self.params.gravity)
 
     # ------------------------------------------------------------------ state
     @property
     def dof(self) -> int:
-        return 3
+        return self._dof
 
     @property
     def time(self) -> float:
@@ -129,15 +133,16 @@ class PumaPlant:
         """Put the arm at (q, qd) and the clock at 0; returns the measured angles.
 
         Args:
-            q: Joint angles (rad), shape (3,). Default: zeros (upright).
-            qd: Joint velocities (rad/s), shape (3,). Default: zeros.
+            q: Joint angles (rad), shape (dof,). Default: zeros (upright).
+            qd: Joint velocities (rad/s), shape (dof,). Default: zeros.
         """
-        qv = [0.0] * 3 if q is None else _as_vector("q", q, 3)
-        qdv = [0.0] * 3 if qd is None else _as_vector("qd", qd, 3)
+        n = self._dof
+        qv = [0.0] * n if q is None else _as_vector("q", q, n)
+        qdv = [0.0] * n if qd is None else _as_vector("qd", qd, n)
         self._sim.reset_joints(qv, qdv)
         self._states = None
         self._steps = 0
-        self._last_list = [0.0, 0.0, 0.0]
+        self._last_list = [0.0] * n
         return torch.tensor(self._quantize(qv), dtype=torch.float64)
 
     def _read_states(self):
@@ -145,7 +150,7 @@ class PumaPlant:
         return self._states if self._states is not None else self._sim.get_states()
 
     def state(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The true joint angles (rad) and velocities (rad/s), each float64 of shape (3,)."""
+        """The true joint angles (rad) and velocities (rad/s), each float64 of shape (dof,)."""
         states = self._read_states()
         return (
             torch.tensor([s[0] for s in states], dtype=torch.float64),
@@ -153,7 +158,7 @@ class PumaPlant:
         )
 
     def measure(self) -> torch.Tensor:
-        """The measured joint angles now (rad), after encoder quantization, shape (3,)."""
+        """The measured joint angles now (rad), after encoder quantization, shape (dof,)."""
         return torch.tensor(self._quantize([s[0] for s in self._read_states()]), dtype=torch.float64)
 
     def _quantize(self, q: list[float]) -> list[float]:
@@ -182,27 +187,56 @@ class PumaPlant:
 
     # ------------------------------------------------------------------ stepping
     def step(self, voltage) -> torch.Tensor:
-        """Hold ``voltage`` (V, shape (3,)) for one control period; return measured angles.
+        """Hold ``voltage`` (V, shape (dof,)) for one control period; return measured angles.
 
         The voltage saturates at each motor's limit. Physics runs ``control_dt /
         physics_dt`` steps of semi-implicit Euler.
         """
-        return torch.tensor(self.step_list(_as_vector("voltage", voltage, 3)), dtype=torch.float64)
+        return torch.tensor(self.step_list(_as_vector("voltage", voltage, self._dof)), dtype=torch.float64)
 
     @property
     def last_voltage(self) -> torch.Tensor:
-        """The saturated voltage applied by the latest step (V), float64 of shape (3,)."""
+        """The saturated voltage applied by the latest step (V), float64 of shape (dof,)."""
         return torch.tensor(self._last_list, dtype=torch.float64)
 
     def step_list(self, voltage: list[float]) -> list[float]:
         """:meth:`step` on Python floats in and out: the fast path of the learning loop."""
-        if len(voltage) != 3:
-            raise ValueError(f"voltage must have 3 entries, got {voltage!r}")
+        if len(voltage) != self._dof:
+            raise ValueError(f"voltage must have {self._dof} entries, got {voltage!r}")
         if not all(math.isfinite(x) for x in voltage):
             raise ValueError(f"voltage must be finite, got {voltage!r}")
+        if self._dof != 3:
+            v = [min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True)]
+            self._last_list = v
+            return self._quantize(self._advance_n(v, self._n_sub))
         v0, v1, v2 = (min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True))
         self._last_list = [v0, v1, v2]
         return self._quantize(self._advance(v0, v1, v2, self._n_sub))
+
+    def _advance_n(self, v: list[float], n_steps: int) -> list[float]:
+        # The same physics step as _advance, for any number of joints, with numpy's solve.
+        sim = self._sim
+        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
+        set_torques, step = sim.set_torques, sim.step
+        arm = np.array(self._arm)
+        cv = np.array(self._gain) * np.array(v)
+        visc, coul = np.array(self._visc), np.array(self._coul)
+        iw = self._inv_width
+        zero = [0.0] * self._dof
+        states = self._states if self._states is not None else get_states()
+        for _ in range(n_steps):
+            q = [st[0] for st in states]
+            w = np.array([st[1] for st in states])
+            u = cv - visc * w - coul * np.tanh(w * iw)
+            m = np.array(mass_matrix(q))
+            m[np.diag_indices_from(m)] += arm
+            x = np.linalg.solve(m, u - np.array(bias(q, w.tolist(), zero)))
+            set_torques(forces=(u - arm * x).tolist())
+            step()
+            states = get_states()
+        self._steps += n_steps
+        self._states = states
+        return [st[0] for st in states]
 
     def _advance(self, v0: float, v1: float, v2: float, n: int) -> list[float]:
         # Everything here is Python floats: for 3x3 work that beats any array call.
@@ -256,7 +290,7 @@ class PumaPlant:
             raise ValueError(f"payload mass must be finite and non-negative, got {mass!r}")
         q, qd = self.state()
         self.payload = float(mass)
-        self._chain = puma260_chain(self.params, self.payload)
+        self._chain = puma260_chain(self.params, self.payload, self._dof)
         # A fresh client, not changeDynamics in place: PyBullet's mass-matrix and
         # inverse-dynamics calls keep a cached model that changeDynamics does not
         # update (pitfall 11; the tests caught it). The new client is made before the
@@ -275,17 +309,47 @@ class PumaPlant:
     def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Voltage (V) that realizes (q, qd, qdd) now, by the independent Newton-Euler
         model plus the motor model; shapes (..., 3). Ignores the voltage limit."""
-        return _inverse_dynamics(self.params, self._chain, *_as_tensors(q, qd, qdd))
+        return _inverse_dynamics(self.params, self._chain, *self._tensors(q, qd, qdd), motors=self._motors)
+
+    def frozen_inverse_dynamics(self):
+        """:meth:`inverse_dynamics` of the arm as it is now, as a callable that a later
+        payload change does not affect (the computed-torque baseline's model)."""
+        params, chain, motors, tensors = self.params, self._chain, self._motors, self._tensors
+
+        def inverse_dynamics(q, qd, qdd):
+            return _inverse_dynamics(params, chain, *tensors(q, qd, qdd), motors=motors)
+
+        return inverse_dynamics
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
         """Joint accelerations (rad/s^2) under voltage (no saturation), by the
         independent model; shapes (..., 3)."""
-        return _forward_dynamics(self.params, self._chain, *_as_tensors(q, qd, voltage))
+        return _forward_dynamics(self.params, self._chain, *self._tensors(q, qd, voltage), motors=self._motors)
 
-    def true_weights(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The Table-1 coefficients, (17,), (16,), (10,), with V = Phi . W for the
-        current payload."""
-        return table1_true_weights(self.params, self._chain, dtype)
+    def _tensors(self, *xs):
+        return _as_tensors(*xs, n=self._dof)
+
+    def true_weights(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
+        """The exact weights for the current payload, with V = Phi . W.
+
+        3 DOF: the Table-1 coefficients, (17,), (16,), (10,). 6 DOF: the coefficients
+        of :meth:`basis`, the generated symbolic basis, one tensor per joint.
+        """
+        if self._dof == 3:
+            return table1_true_weights(self.params, self._chain, dtype)
+        return self.basis().true_weights(self._chain, self._motors, dtype)
+
+    def basis(self):
+        """The symbolic subsystem basis of this arm's structure (:mod:`felnn.symbolic`),
+        derived from the nominal description and cached on disk. It depends only on the
+        kinematics and on which inertial parameters are zero, so a payload does not
+        change it; a learner may use it, as the paper's learner used Table 1."""
+        if self._basis is None:
+            from felnn.symbolic import symbolic_basis
+
+            self._basis = symbolic_basis(puma260_chain(self.params, dof=self._dof), gravity=self.params.gravity,
+                                         sign_width=self.params.coulomb_width)  # fmt: skip
+        return self._basis
 
     def close(self) -> None:
         """Disconnect the physics client."""
@@ -303,11 +367,11 @@ class PumaPlant:
             sim.close()
 
 
-def _as_tensors(*xs):
+def _as_tensors(*xs, n: int = 3):
     out = []
     for x in xs:
         t = torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x
-        if t.shape[-1:] != (3,):
-            raise ValueError(f"expected shape (..., 3), got {tuple(t.shape)}")
+        if t.shape[-1:] != (n,):
+            raise ValueError(f"expected shape (..., {n}), got {tuple(t.shape)}")
         out.append(t)
     return out

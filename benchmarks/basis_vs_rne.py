@@ -1,0 +1,157 @@
+"""The paper's computational claim on today's hardware: the generated 6-DOF subsystem
+basis against recursive Newton-Euler, per state, single-call and batched.
+
+Paper (1988): the basis took 0.08 s per evaluation against RNE's 0.04 s, with the
+argument that the basis would win on parallel hardware. Here, in one run:
+
+- the generated basis in torch (subsystems, then V = Phi . W), batched;
+- PyBullet ``calculateInverseDynamics`` in a loop;
+- a batched torch RNE (``felnn.plant.rne``);
+- pinocchio's RNEA in a loop, when ``pinocchio`` is installed (``pip install pin``).
+
+Each is timed at 1, 1k and 100k states (the loops at up to 10k and reported per
+state), float64 and float32 where it applies, on CPU and on CUDA when present. Times
+are the best of several repeats; ratios are to pinocchio, or to PyBullet without it.
+
+    python benchmarks/basis_vs_rne.py [--sizes 1,1000,100000] [--threads N] [--device cpu|cuda|all]
+"""
+
+import argparse
+import json
+import platform
+import time
+
+import torch
+
+from felnn.plant import PumaPlant
+from felnn.plant.chain import puma260_chain
+from felnn.plant.rne import rne
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--sizes", default="1,1000,100000")
+ap.add_argument("--loop-cap", type=int, default=10000, help="most states for the per-state loops")
+ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+ap.add_argument("--device", default="all", choices=("cpu", "cuda", "all"))
+ap.add_argument("--json", default=None, help="also write the rows here")
+args = ap.parse_args()
+if args.threads:
+    torch.set_num_threads(args.threads)
+sizes = [int(s) for s in args.sizes.split(",")]
+devices = ["cpu"] if args.device == "cpu" or not torch.cuda.is_available() else ["cpu", "cuda"]
+if args.device == "cuda":
+    devices = ["cuda"]
+
+plant = PumaPlant(dof=6)
+chain = puma260_chain(plant.params, dof=6)
+basis = plant.basis()
+weights64 = plant.true_weights()
+gravity = plant.params.gravity
+
+
+def states(n, dtype, device):
+    g = torch.Generator().manual_seed(0)
+    q = (torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * 2
+    qd = torch.randn(n, 6, generator=g, dtype=torch.float64) * 2
+    qdd = torch.randn(n, 6, generator=g, dtype=torch.float64) * 5
+    return tuple(x.to(dtype=dtype, device=device) for x in (q, qd, qdd))
+
+
+def best_time(fn, device, repeats):
+    fn()  # warm-up (and CUDA kernel selection)
+    best = float("inf")
+    for _ in range(repeats):
+        if device == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+rows = []
+
+
+def record(method, device, dtype, n, seconds, states_timed):
+    rows.append({"method": method, "device": device, "dtype": str(dtype).replace("torch.", ""), "states": n,
+                 "us_per_state": 1e6 * seconds / states_timed, "call_ms": 1e3 * seconds})  # fmt: skip
+
+
+for device in devices:
+    for dtype in (torch.float64, torch.float32):
+        w = [x.to(dtype=dtype, device=device) for x in weights64]
+        for n in sizes:
+            q, qd, qdd = states(n, dtype, device)
+            repeats = 20 if n <= 1000 else 3
+
+            def basis_call(q=q, qd=qd, qdd=qdd, w=w):
+                return torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
+
+            def rne_call(q=q, qd=qd, qdd=qdd):
+                return rne(chain, q, qd, qdd, gravity)
+
+            with torch.no_grad():
+                record("generated basis (torch)", device, dtype, n, best_time(basis_call, device, repeats), n)
+                record("Newton-Euler (torch, batched)", device, dtype, n, best_time(rne_call, device, repeats), n)
+
+# The per-state loops: float64 on the CPU only.
+loop_sizes = sorted({min(n, args.loop_cap) for n in sizes})
+bias = plant._sim.bias
+for n in loop_sizes:
+    q, qd, qdd = (x.tolist() for x in states(n, torch.float64, "cpu"))
+
+    def bullet_loop(q=q, qd=qd, qdd=qdd):
+        for a, b, c in zip(q, qd, qdd, strict=True):
+            bias(a, b, c)
+
+    record("PyBullet calculateInverseDynamics (loop)", "cpu", torch.float64, n,
+           best_time(bullet_loop, "cpu", 5 if n <= 1000 else 2), n)  # fmt: skip
+
+try:
+    import numpy as np
+    import pinocchio as pin
+
+    from felnn.plant.urdf import chain_to_urdf
+
+    model = pin.buildModelFromXML(chain_to_urdf(chain, limits=plant.params.limits_for(6)))
+    data = model.createData()
+    for n in loop_sizes:
+        q, qd, qdd = (x.numpy() for x in states(n, torch.float64, "cpu"))
+        qs, vs, accs = [np.ascontiguousarray(x) for x in q], [np.ascontiguousarray(x) for x in qd], [
+            np.ascontiguousarray(x) for x in qdd]  # fmt: skip
+
+        def pin_loop(qs=qs, vs=vs, accs=accs):
+            for a, b, c in zip(qs, vs, accs, strict=True):
+                pin.rnea(model, data, a, b, c)
+
+        record("pinocchio RNEA (loop)", "cpu", torch.float64, n, best_time(pin_loop, "cpu", 5 if n <= 1000 else 2), n)
+    reference = "pinocchio RNEA (loop)"
+    pin_version = pin.__version__
+except ImportError:
+    reference = "PyBullet calculateInverseDynamics (loop)"
+    pin_version = None
+
+
+def ref_time(n):
+    cands = [r for r in rows if r["method"] == reference]
+    exact = [r for r in cands if r["states"] == n]
+    return (exact or [max(cands, key=lambda r: r["states"])])[0]["us_per_state"]
+
+
+cpu = platform.processor() or platform.machine()
+print(f"# basis vs RNE, 6-DOF PUMA: {sum(basis.sizes)} subsystems; torch {torch.__version__}, "
+      f"{torch.get_num_threads()} CPU threads, devices {devices}"
+      + (f" ({torch.cuda.get_device_name(0)})" if "cuda" in devices else "")
+      + f"; CPU {cpu}; pinocchio {pin_version or 'not installed'}")  # fmt: skip
+print(f"# ratio = time per state / {reference} at the same number of states (or its largest)")
+print("| method | device | dtype | states | us per state | call (ms) | ratio |")
+print("|---|---|---|---|---|---|---|")
+for r in rows:
+    ratio = r["us_per_state"] / ref_time(r["states"])
+    print(f"| {r['method']} | {r['device']} | {r['dtype']} | {r['states']} | {r['us_per_state']:.3g} "
+          f"| {r['call_ms']:.3g} | {ratio:.3g} |")  # fmt: skip
+if args.json:
+    with open(args.json, "w") as fh:
+        json.dump({"reference": reference, "rows": rows, "devices": devices}, fh, indent=1)
+plant.close()

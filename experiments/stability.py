@@ -1,0 +1,65 @@
+"""Where each learning rule becomes unstable (issue 6): a sweep of its step size.
+
+For every rule and setting, 10 repetitions of the training pattern under Exp II and
+Exp III gains. A run that diverges stops cleanly (``History.stopped``); the table says
+at which repetition, and the last joint-2 MSE relative to PD alone otherwise.
+
+    python experiments/stability.py [--out runs/stability] [--repetitions 10]
+"""
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import felnn
+from felnn.experiments import ExperimentConfig
+
+#: name -> (rule, swept key, values, fixed settings). The paper's rule is swept with one
+#: common tau for all weights (Table 2's are 100-3000 s).
+SWEEPS = {
+    "paper": ("paper", "tau", [0.3, 1.0, 3.0, 10.0, 30.0], {}),
+    "normalized": ("normalized", "rule_tau", [0.1, 0.3, 1.0, 3.0, 10.0], {}),
+    "nlms": ("nlms", "nlms_mu", [0.01, 0.03, 0.1, 0.3, 1.0], {}),
+    "rls": ("rls", "rls_forgetting", [0.9, 0.98, 0.995, 0.9995, 0.99995], {}),
+    "rls_unbounded": ("rls", "rls_forgetting", [0.9, 0.98, 0.995], {"rls_max_trace": 1e12}),
+    "rls_delta": ("rls", "rls_delta", [0.003, 0.03, 0.3, 3.0], {}),
+}
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--out", default="runs/stability")
+ap.add_argument("--repetitions", type=int, default=10)
+args = ap.parse_args()
+out = Path(args.out)
+out.mkdir(parents=True, exist_ok=True)
+
+train = felnn.training_pattern()
+rows = []
+for condition in ("exp2", "exp3"):
+    base = ExperimentConfig.preset(condition)
+    pd = felnn.PDController(base.kp, base.kd)
+    with felnn.PumaPlant() as plant:
+        pd_mse = felnn.run(plant, None, pd, train, 1).mse[0, 1].item()
+    for rule, key, values, fixed in SWEEPS.values():
+        for value in values:
+            config = dataclasses.replace(base, rule=rule, **fixed, **{key: value})
+            model = felnn.BasisInverseDynamics()
+            opt = felnn.make_learning_rule(config, model, train)
+            with felnn.PumaPlant() as plant:
+                h = felnn.run(plant, model, pd, train, args.repetitions, opt, keep_traces=())
+            row = {
+                "condition": condition, "rule": rule, "setting": ", ".join(f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
+                "stable": h.stopped is None, "repetitions_done": len(h),
+                "last_mse_over_pd": h.mse[-1, 1].item() / pd_mse if len(h) else None, "stopped": h.stopped,
+            }  # fmt: skip
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+
+lines = ["| condition | rule | setting | outcome | last MSE / PD |", "|---|---|---|---|---|"]
+for r in rows:
+    outcome = "stable" if r["stable"] else f"stopped in repetition {r['repetitions_done'] + 1}"
+    last = "-" if r["last_mse_over_pd"] is None else f"{r['last_mse_over_pd']:.3g}"
+    lines.append(f"| {r['condition']} | {r['rule']} | {r['setting']} | {outcome} | {last} |")
+(out / "stability.md").write_text("\n".join(lines) + "\n")
+(out / "stability.json").write_text(json.dumps(rows, indent=1))
+print("\n".join(lines))

@@ -1,0 +1,495 @@
+"""The ablation: every learner and baseline, under Exp II and Exp III gains, over seeds.
+
+One job is one (learner, condition, seed). It runs on a fresh plant, in its own
+process, and writes ``<logdir>/cache/<learner>-<condition>-seed<seed>.json`` when it
+finishes, so an interrupted ablation resumes where it stopped. A job:
+
+1. perturbs the training and test patterns by a seeded constant offset of the joint
+   angles, and seeds the model initialization (MLP);
+2. measures PD alone on every trajectory it uses (the reference of every ratio);
+3. trains for ``repetitions`` repetitions, then evaluates the frozen model on the test
+   pattern and on a family of unseen random trajectories at 1x, 2x and 3x the
+   training speed;
+4. attaches the payload and trains ``payload_repetitions`` more, to measure recovery.
+
+:func:`summarize` turns the jobs into ``table.md``, ``rules.md``,
+``generalization.md``, ``results.json`` and the plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import torch
+
+from felnn.baselines import ComputedTorque, direct_inverse_learning
+from felnn.control import PDController
+from felnn.experiments import ExperimentConfig, evaluate, make_learning_rule
+from felnn.learning import run
+from felnn.models import BasisInverseDynamics, make_model
+from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
+
+__all__ = ["CONDITIONS", "LEARNERS", "AblationConfig", "run_ablation", "run_job", "summarize"]
+
+#: Feedback gains of the paper's Exp II and Exp III (V/rad, V s/rad).
+CONDITIONS = {"exp2": (60.0, 1.2), "exp3": (20.0, 0.4)}
+
+#: Learner name -> ExperimentConfig overrides (``None``: a baseline with its own loop).
+LEARNERS: dict[str, dict | None] = {
+    "pd": None,
+    "computed_torque": None,
+    "direct_inverse": None,
+    "basis": {"model": "basis", "rule": "paper", "tau": "table2"},
+    "basis_normalized": {"model": "basis", "rule": "normalized"},
+    "basis_nlms": {"model": "basis", "rule": "nlms"},
+    "basis_rls": {"model": "basis", "rule": "rls"},
+    "mlp": {"model": "mlp", "rule": "paper"},
+    "mlp_adam": {"model": "mlp", "rule": "adam"},
+}
+
+#: Joint-2 MSE within this factor of the pre-payload value counts as recovered.
+RECOVERY_FACTOR = 1.1
+
+
+@dataclass
+class AblationConfig:
+    """What to run. ``quick()`` gives the few-minute version the tests use.
+
+    Attributes:
+        learners: Names from :data:`LEARNERS`.
+        conditions: Names from :data:`CONDITIONS`.
+        seeds: Number of seeds (0 .. seeds-1).
+        repetitions: Training repetitions of the 6 s pattern (300 = the paper's 30 min).
+        payload_repetitions: Repetitions after the payload is attached.
+        payload_mass: Payload (kg).
+        perturbation: Size (rad) of the seeded offset of the training and test patterns.
+        generalization_trajectories: Unseen random trajectories per speed.
+        speeds: Speed factors of the unseen trajectories (1 = the training speed).
+        direct_inverse_learning_fraction: Share of the repetitions that direct inverse
+            modelling spends in learning mode before switching to control mode.
+        workers: Processes; None: all cores.
+        logdir: Output folder.
+    """
+
+    learners: tuple[str, ...] = tuple(LEARNERS)
+    conditions: tuple[str, ...] = tuple(CONDITIONS)
+    seeds: int = 5
+    repetitions: int = 300
+    payload_repetitions: int = 50
+    payload_mass: float = 0.315
+    perturbation: float = 0.05
+    generalization_trajectories: int = 4
+    speeds: tuple[float, ...] = (1.0, 2.0, 3.0)
+    direct_inverse_learning_fraction: float = 0.5
+    workers: int | None = None
+    logdir: str = "runs/ablation"
+
+    def __post_init__(self) -> None:
+        self.learners, self.conditions, self.speeds = tuple(self.learners), tuple(self.conditions), tuple(self.speeds)
+        for name in self.learners:
+            if name not in LEARNERS:
+                raise ValueError(f"unknown learner {name!r}; choose from {list(LEARNERS)}")
+        for name in self.conditions:
+            if name not in CONDITIONS:
+                raise ValueError(f"unknown condition {name!r}; choose from {list(CONDITIONS)}")
+        for name in ("seeds", "repetitions", "payload_repetitions", "generalization_trajectories"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v > 0):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.repetitions < 2:
+            raise ValueError(f"repetitions must be at least 2, got {self.repetitions!r}")
+        if not (0 < self.direct_inverse_learning_fraction < 1):
+            raise ValueError(
+                f"direct_inverse_learning_fraction must be in (0, 1), got {self.direct_inverse_learning_fraction!r}"
+            )
+        if any(not (math.isfinite(s) and s > 0) for s in self.speeds):
+            raise ValueError(f"speeds must be positive, got {list(self.speeds)!r}")
+        if not (math.isfinite(self.perturbation) and self.perturbation >= 0):
+            raise ValueError(f"perturbation must be non-negative, got {self.perturbation!r}")
+        if self.workers is not None and not (isinstance(self.workers, int) and self.workers > 0):
+            raise ValueError(f"workers must be a positive integer or None, got {self.workers!r}")
+
+    @classmethod
+    def quick(cls, **overrides) -> AblationConfig:
+        """A few minutes on 2 cores: 2 seeds, 6 + 3 repetitions, 1 unseen trajectory per speed."""
+        values = {"seeds": 2, "repetitions": 6, "payload_repetitions": 3, "generalization_trajectories": 1}
+        return cls(**{**values, **overrides})
+
+    def job_key(self) -> str:
+        """Hash of everything a job's numbers depend on: the job-defining settings (not
+        learners, seeds, workers or logdir) and felnn's source code."""
+        keep = {
+            k: v for k, v in asdict(self).items() if k not in ("learners", "conditions", "seeds", "workers", "logdir")
+        }
+        return hashlib.sha256(json.dumps({**keep, "source": _source_hash()}, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _source_hash() -> str:
+    """felnn's own code: a change to it invalidates cached jobs."""
+    root = Path(__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _rms_speed(traj: Trajectory) -> list[float]:
+    return traj.qd.square().mean(0).sqrt().tolist()
+
+
+def _offset(seed: int, size: float, n: int) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(10_000 + seed)
+    return (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * size
+
+
+def _generalization_family(config: AblationConfig, seed: int, rms: list[float], limits) -> dict[float, list]:
+    """The same unseen paths at every speed: seeded per (seed, index), not on training."""
+    family = {}
+    for speed in config.speeds:
+        family[speed] = []
+        for i in range(config.generalization_trajectories):
+            gen = torch.Generator().manual_seed(20_000 + 100 * seed + i)
+            family[speed].append(random_multisine(gen, rms, speed=speed, limits=limits))
+    return family
+
+
+def _first_at_or_below(values: list[float], threshold: float) -> int | None:
+    """1-based count of repetitions until the value first reaches the threshold."""
+    return next((i + 1 for i, v in enumerate(values) if v <= threshold), None)
+
+
+def _mean_joints(row) -> float:
+    return float(sum(row) / len(row))
+
+
+def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key: str | None = None) -> dict:
+    """One (learner, condition, seed): see the module docstring. Returns plain data.
+
+    ``key`` (default ``config.job_key()``) is stored with the result for the cache.
+    """
+    from felnn.plant import PumaPlant  # the harness, not the learner, owns the plant
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    kp, kd = CONDITIONS[condition]
+    base = ExperimentConfig.preset(condition, figures=False, test=None)
+    overrides = LEARNERS[learner] or {}
+    exp = dataclasses.replace(base, **overrides) if overrides else base
+    plant = PumaPlant()
+    limits = plant.params.joint_limits
+    offset = _offset(seed, config.perturbation, plant.dof)
+    train = training_pattern().perturbed(offset)
+    test = test_pattern().perturbed(offset)
+    train.check_limits(limits)
+    family = _generalization_family(config, seed, _rms_speed(training_pattern()), limits)
+
+    def pd_mse(traj: Trajectory) -> list[float]:
+        return evaluate(None, traj, exp).mse[0].tolist()
+
+    pd_train, pd_test = pd_mse(train), pd_mse(test)
+    pd_family = {s: [pd_mse(t)[1] for t in ts] for s, ts in family.items()}
+
+    torch.manual_seed(seed)
+    pd = PDController(kp, kd, exp.control_dt)
+    model, history, mode_switch = None, None, None
+    if learner == "pd":
+        history = run(plant, None, pd, train, 1, keep_traces=())
+    elif learner == "computed_torque":
+        model = ComputedTorque.from_plant(plant)  # the nominal arm, frozen
+        history = run(plant, model, pd, train, 2, keep_traces=())
+    elif learner == "direct_inverse":
+        model = BasisInverseDynamics()
+        opt = make_learning_rule(dataclasses.replace(exp, rule="normalized"), model, train)
+        mode_switch = max(1, round(config.direct_inverse_learning_fraction * config.repetitions))
+        history = direct_inverse_learning(plant, model, pd, train, mode_switch, opt)
+        history.extend(
+            run(plant, model, pd, train, config.repetitions - mode_switch, None, keep_traces=(),
+                start_repetition=mode_switch, reset=False)
+        )  # fmt: skip
+    else:
+        model = make_model("mlp", hidden=exp.mlp_hidden) if exp.model == "mlp" else make_model("basis")
+        opt = make_learning_rule(exp, model, train)
+        history = run(plant, model, pd, train, config.repetitions, opt, keep_traces=(), snapshot_every=10**9)
+
+    learns = learner not in ("pd", "computed_torque", "direct_inverse")
+    curve = (history.mse[:, 1] / pd_train[1]).tolist()
+    result = {
+        "learner": learner, "condition": condition, "seed": seed, "key": key or config.job_key(),
+        "stopped": history.stopped, "mode_switch": mode_switch,
+        "pd_train_mse": pd_train, "pd_test_mse": pd_test,
+        "curve": curve,
+        "train_rel": curve[-1],
+        "reps_to_10x": _first_at_or_below(curve, 0.1) if learner != "pd" else None,
+        "reps_to_100x": _first_at_or_below(curve, 0.01) if learner != "pd" else None,
+        "ms_ff": _mean_joints(history.ms_ff[-1]), "ms_fb": _mean_joints(history.ms_fb[-1]),
+        "ms_total": _mean_joints(history.ms_total[-1]),
+    }  # fmt: skip
+    if history.stopped is None:
+        result["test_rel"] = evaluate(model, test, exp).mse[0, 1].item() / pd_test[1]
+        result["generalization"] = {
+            str(s): [evaluate(model, t, exp).mse[0, 1].item() / ref for t, ref in zip(ts, pd_family[s], strict=True)]
+            for s, ts in family.items()
+        }
+        if isinstance(model, BasisInverseDynamics):
+            truth = plant.true_weights()
+            result["weight_rel_error"] = [
+                ((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, truth, strict=True)
+            ]
+        # The payload: learners keep learning; the baselines keep what they have.
+        before = history.mse[-1, 1].item()
+        plant.attach_payload(config.payload_mass)
+        n_after = config.payload_repetitions if (learns or learner == "direct_inverse") else 1
+        after = run(plant, model, pd, train, n_after, opt if learns else None, keep_traces=(), reset=False,
+                    start_repetition=len(history), snapshot_every=10**9)  # fmt: skip
+        post = after.mse[:, 1].tolist()
+        result["payload_curve"] = [v / pd_train[1] for v in post]
+        result["payload_spike"] = post[0] / before
+        # PD and computed torque run one repetition with the payload: they cannot adapt.
+        result["payload_recovery"] = _first_at_or_below(post, RECOVERY_FACTOR * before) if n_after > 1 else None
+        result["adapts"] = n_after > 1
+        result["stopped"] = after.stopped
+    plant.close()
+    result["wall_s"] = time.perf_counter() - t0
+    return result
+
+
+def _cache_path(config: AblationConfig, learner: str, condition: str, seed: int) -> Path:
+    return Path(config.logdir) / "cache" / f"{learner}-{condition}-seed{seed}.json"
+
+
+def _load_cached(path: Path, key: str) -> dict | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return data if data.get("key") == key else None
+
+
+def _job_to_cache(config: AblationConfig, key: str, learner: str, condition: str, seed: int) -> dict:
+    result = run_job(config, learner, condition, seed, key)
+    path = _cache_path(config, learner, condition, seed)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result))
+    tmp.replace(path)  # atomic: an interrupted write leaves no half file
+    return result
+
+
+def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bool = False) -> dict:
+    """Run every missing job (in parallel), then summarize; returns the summary.
+
+    Args:
+        config: What to run.
+        use_cache: Reuse finished jobs from ``<logdir>/cache`` written by the same
+            job-defining settings.
+        progress: Print one line per finished job.
+    """
+    (Path(config.logdir) / "cache").mkdir(parents=True, exist_ok=True)
+    key = config.job_key()
+    jobs = [(lr, c, s) for c in config.conditions for lr in config.learners for s in range(config.seeds)]
+    results, todo = {}, []
+    for job in jobs:
+        cached = _load_cached(_cache_path(config, *job), key) if use_cache else None
+        if cached is not None:
+            results[job] = cached
+        else:
+            todo.append(job)
+    reused = len(results)
+    workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
+    if todo and workers == 1:
+        for job in todo:
+            results[job] = _job_to_cache(config, key, *job)
+            if progress:
+                print(f"done {job} in {results[job]['wall_s']:.1f} s", flush=True)
+    elif todo:
+        # Slow jobs first, so that the pool does not end waiting on one of them.
+        todo.sort(key=lambda j: (not LEARNERS[j[0]] or LEARNERS[j[0]].get("model") != "mlp", j))
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(_job_to_cache, config, key, *job): job for job in todo}
+            for fut in as_completed(futures):
+                job = futures[fut]
+                results[job] = fut.result()
+                if progress:
+                    print(f"done {job} in {results[job]['wall_s']:.1f} s", flush=True)
+    summary = summarize(config, [results[j] for j in jobs])
+    summary["jobs_run"], summary["jobs_reused"] = len(todo), reused
+    (Path(config.logdir) / "results.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+# ---------------------------------------------------------------------- summary
+def _stats(values) -> dict:
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    n = len(vals)
+    mean = sum(vals) / n if n else None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else (0.0 if n else None)
+    return {"mean": mean, "sd": sd, "min": min(vals) if n else None, "max": max(vals) if n else None, "n": n,
+            "of": len(list(values))}  # fmt: skip
+
+
+def _fmt(stat: dict, digits: int = 3, integer: bool = False) -> str:
+    if stat["mean"] is None:
+        return "never"
+    text = f"{stat['mean']:.1f} ± {stat['sd']:.1f}" if integer else f"{stat['mean']:.{digits}g} ± {stat['sd']:.2g}"
+    if stat["n"] < stat["of"]:
+        text += f" ({stat['n']}/{stat['of']})"
+    return text
+
+
+def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
+    """Mean ± sd over seeds per (learner, condition), as tables, JSON and plots."""
+    rows = []
+    for condition in config.conditions:
+        for learner in config.learners:
+            mine = [j for j in jobs if j["learner"] == learner and j["condition"] == condition]
+            row = {"learner": learner, "condition": condition, "seeds": len(mine),
+                   "stopped": [j["stopped"] for j in mine if j["stopped"]]}  # fmt: skip
+            for key in ("train_rel", "test_rel", "reps_to_10x", "reps_to_100x", "payload_recovery",
+                        "payload_spike", "ms_ff", "ms_fb", "ms_total"):  # fmt: skip
+                row[key] = _stats([j.get(key) for j in mine])
+            if all("weight_rel_error" in j for j in mine) and mine:
+                row["weight_rel_error"] = _stats([sum(j["weight_rel_error"]) / 3 for j in mine])
+            row["generalization"] = {
+                str(s): _stats([sum(j["generalization"][str(s)]) / len(j["generalization"][str(s)])
+                                for j in mine if "generalization" in j])
+                for s in config.speeds
+            }  # fmt: skip
+            row["curves"] = [j["curve"] for j in mine]
+            row["payload_curves"] = [j.get("payload_curve", []) for j in mine]
+            row["mode_switch"] = mine[0]["mode_switch"] if mine else None
+            row["adapts"] = any(j.get("adapts", False) for j in mine)
+            rows.append(row)
+    out = Path(config.logdir)
+    tables = {
+        "table.md": _main_table(rows),
+        "rules.md": _rules_table(rows),
+        "generalization.md": _gen_table(config, rows),
+    }
+    for name, text in tables.items():
+        (out / name).write_text(text)
+    figures = _plots(config, rows, out)
+    return {"config": asdict(config), "rows": rows, "tables": list(tables), "figures": figures}
+
+
+def _main_table(rows: list[dict]) -> str:
+    lines = [
+        "| condition | learner | train MSE / PD | test MSE / PD | reps to 10x | payload recovery (reps) "
+        "| ms V_i (V²) | ms V_f (V²) | ms V (V²) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        recovery = _fmt(r["payload_recovery"], integer=True) if r["adapts"] else "n/a (fixed)"
+        lines.append(
+            f"| {r['condition']} | {r['learner']} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
+            f"| {_fmt(r['reps_to_10x'], integer=True)} | {recovery} "
+            f"| {_fmt(r['ms_ff'])} | {_fmt(r['ms_fb'])} | {_fmt(r['ms_total'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _rules_table(rows: list[dict]) -> str:
+    lines = [
+        "| condition | rule | reps to 10x | reps to 100x | final MSE / PD | test MSE / PD | payload recovery (reps) "
+        "| weight error |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "weight_rel_error" not in r or r["learner"] == "direct_inverse":
+            continue
+        rule = {"basis": "paper (Table 2)"}.get(r["learner"], r["learner"].removeprefix("basis_"))
+        lines.append(
+            f"| {r['condition']} | {rule} | {_fmt(r['reps_to_10x'], integer=True)} "
+            f"| {_fmt(r['reps_to_100x'], integer=True)} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
+            f"| {_fmt(r['payload_recovery'], integer=True)} | {_fmt(r['weight_rel_error'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
+    head = " | ".join(f"{s:g}x speed" for s in config.speeds)
+    lines = [f"| condition | learner | {head} |", "|---|---|" + "---|" * len(config.speeds)]
+    for r in rows:
+        cells = " | ".join(_fmt(r["generalization"][str(s)]) for s in config.speeds)
+        lines.append(f"| {r['condition']} | {r['learner']} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plots(config: AblationConfig, rows: list[dict], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    fig, axes = plt.subplots(1, len(config.conditions), figsize=(6 * len(config.conditions), 4.2), squeeze=False)
+    for ax, condition in zip(axes[0], config.conditions, strict=True):
+        for r in (r for r in rows if r["condition"] == condition):
+            color = None
+            for phase, start, end in (("curves", 1, config.repetitions),
+                                      ("payload_curves", config.repetitions + 1,
+                                       config.repetitions + config.payload_repetitions)):  # fmt: skip
+                curves = [c for c in r[phase] if c]
+                if not curves:
+                    continue
+                length = min(len(c) for c in curves)
+                stacked = torch.tensor([c[:length] for c in curves])
+                mean, low, high = stacked.mean(0), stacked.min(0).values, stacked.max(0).values
+                style = "-"
+                if not r["adapts"] or (r["learner"] == "direct_inverse" and phase == "payload_curves"):
+                    # A fixed controller repeats itself: its last repetition, drawn flat.
+                    style = ":" if not r["adapts"] else "-"
+                if length < end - start + 1:
+                    pad = end - start + 1 - length
+                    mean, low, high = (torch.cat([x, x[-1:].expand(pad)]) for x in (mean, low, high))
+                    style = ":"
+                x = range(start, end + 1)
+                label = r["learner"] if phase == "curves" else None
+                (line,) = ax.plot(x, mean, style, color=color, label=label)
+                color = line.get_color()
+                ax.fill_between(x, low, high, color=color, alpha=0.2)
+        if any(r["mode_switch"] for r in rows):
+            switch = next(r["mode_switch"] for r in rows if r["mode_switch"])
+            ax.axvline(switch + 0.5, color="0.5", lw=0.8, ls=":")
+            ax.text(switch + 0.5, 0.3, " direct inverse: control mode", fontsize=7, va="top", color="0.4")
+        ax.axvline(config.repetitions + 0.5, color="k", lw=0.8, ls="--")
+        ax.text(config.repetitions + 0.5, 1.0, " payload", fontsize=8, va="top")
+        ax.set_yscale("log")
+        ax.set_xlabel("repetition (6 s each)")
+        ax.set_ylabel("joint-2 MSE / PD alone")
+        ax.set_title(f"{condition}: learning curves (mean, min-max over seeds)")
+    axes[0][0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "learning_curves.png", dpi=110)
+    plt.close(fig)
+    names.append("learning_curves.png")
+
+    fig, axes = plt.subplots(1, len(config.conditions), figsize=(6 * len(config.conditions), 4.2), squeeze=False)
+    for ax, condition in zip(axes[0], config.conditions, strict=True):
+        for r in (r for r in rows if r["condition"] == condition and r["learner"] != "pd"):
+            stats = [r["generalization"][str(s)] for s in config.speeds]
+            if any(s["mean"] is None for s in stats):
+                continue
+            mean = [s["mean"] for s in stats]
+            yerr = [[m - s["min"] for m, s in zip(mean, stats, strict=True)],
+                    [s["max"] - m for m, s in zip(mean, stats, strict=True)]]  # fmt: skip
+            ax.errorbar(config.speeds, mean, yerr=yerr, marker="o", capsize=3, label=r["learner"])
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel("speed / training speed")
+        ax.set_ylabel("joint-2 MSE / PD alone (unseen trajectories)")
+        ax.set_title(f"{condition}: unseen trajectories (mean over seeds, min-max bars)")
+    axes[0][0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "generalization.png", dpi=110)
+    plt.close(fig)
+    names.append("generalization.png")
+    return names

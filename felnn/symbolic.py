@@ -1,0 +1,530 @@
+"""A linear-in-parameters subsystem basis for any revolute serial arm, derived symbolically.
+
+The paper derived its 6-DOF PUMA basis with REDUCE (942 subsystems). Here sympy plays
+REDUCE's part, with the scaling advice of issue 5: not a Lagrangian, but a symbolic
+Newton-Euler recursion in the link frames, over a sparse polynomial ring
+Q[c_i, s_i, qd_i, qdd_i, sig_i, parameters], reducing s_i^2 = 1 - c_i^2 after every
+product. Each joint torque comes out as a sum of state monomials (the subsystems' raw
+material) times linear forms in the physical parameters (the weights).
+
+Physical parameters per link i, in its own frame at joint i (the frame of
+:class:`felnn.plant.chain.Chain`, parallel to the world at q = 0): mass ``m``, first
+moment ``hx hy hz`` (= m c), inertia about the frame origin ``Ixx Ixy Ixz Iyy Iyz Izz``;
+per motor: armature ``A``, viscous ``B``, Coulomb ``Fc`` and the voltage gain C, by which
+each joint's weights are divided (the output is a voltage, as in Table 1).
+
+Subsystems: within one joint and one kind (inertia, centripetal, Coriolis, gravity,
+friction), monomials whose parameter forms are proportional are merged into one
+subsystem (sum of the monomials with the rational ratios), and forms that are
+identically zero are dropped. ``structural=True`` (default) treats the parameters that
+are exactly zero in the arm's description (products of inertia, off-plane centres of
+mass) as zero, the way Table 1 does; ``structural=False`` keeps all 10 per link.
+
+:func:`symbolic_basis` returns a :class:`SymbolicBasis` (the basis protocol of
+:class:`felnn.BasisInverseDynamics`), evaluated by a generated module that is cached on
+disk under a hash of the description and regenerated when it changes.
+
+The generator reads only the kinematic description (and, for ``true_weights``, the
+inertial and motor parameters); the learner sees the basis functions only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import torch
+
+__all__ = ["KINDS", "SymbolicBasis", "derive", "lumped_parameters", "symbolic_basis"]
+
+#: Subsystem kinds, in the paper's order, plus friction (the motor model) and "mixed"
+#: (a subsystem merged across kinds, only with ``merge="all"``).
+KINDS = ("inertia", "centripetal", "coriolis", "gravity", "friction", "mixed")
+
+#: Link parameter names, in order.
+LINK_PARAMETERS = ("m", "hx", "hy", "hz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")
+MOTOR_PARAMETERS = ("A", "B", "Fc")
+
+_GENERATOR_VERSION = 3
+
+
+def _rational(x: float) -> Fraction:
+    # The decimal text of a float is what a person wrote; its exact binary value would
+    # turn 0.33 into a 54-bit fraction and slow the algebra down for nothing.
+    return Fraction(repr(float(x)))
+
+
+def lumped_parameters(chain) -> list[dict[str, float]]:
+    """Mass, first moment and inertia about the link origin of each link's bodies."""
+    out = []
+    for bodies in chain.bodies:
+        m = sum(b.mass for b in bodies)
+        h = [sum(b.mass * b.com[k] for b in bodies) for k in range(3)]
+        inertia = [[0.0] * 3 for _ in range(3)]
+        for b in bodies:
+            c = b.com
+            cc = sum(x * x for x in c)
+            for r in range(3):
+                for s in range(3):
+                    inertia[r][s] += (b.inertia[r] if r == s else 0.0) + b.mass * (
+                        (cc if r == s else 0.0) - c[r] * c[s]
+                    )
+        out.append({
+            "m": m, "hx": h[0], "hy": h[1], "hz": h[2],
+            "Ixx": inertia[0][0], "Ixy": inertia[0][1], "Ixz": inertia[0][2],
+            "Iyy": inertia[1][1], "Iyz": inertia[1][2], "Izz": inertia[2][2],
+        })  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------------ the derivation
+@dataclass(frozen=True)
+class Derivation:
+    """The symbolic result, as plain data.
+
+    Attributes:
+        n: Joints.
+        parameters: Parameter names, e.g. ``"m2"``, ``"Izz1"``, ``"A3"``.
+        subsystems: Per joint, a list of subsystems, each a dict with ``kind``,
+            ``terms`` (list of (exponents, ratio) with exponents over the atoms
+            c_1..c_n, s_1..s_n, qd_1..qd_n, qdd_1..qdd_n, sig_1..sig_n and ratio a string
+            fraction) and ``weight`` (parameter name -> string fraction).
+        raw_terms: Per joint, the distinct nonzero (monomial, kind) terms before merging.
+        seconds: Wall time of the derivation.
+    """
+
+    n: int
+    parameters: tuple[str, ...]
+    subsystems: tuple[tuple[dict, ...], ...]
+    raw_terms: tuple[int, ...]
+    seconds: float
+
+
+def _rotation(axis, c, s, one, zero):
+    """Rot(axis, q) for a coordinate axis, entries as ring elements."""
+    x, y, z = (round(a) for a in axis)
+    if sorted(abs(v) for v in (x, y, z)) != [0, 0, 1] or any(abs(a - round(a)) > 1e-12 for a in axis):
+        raise ValueError(f"joint axes must be coordinate axes (e.g. (0, 1, 0)), got {tuple(axis)!r}")
+    if x:
+        return [[one, zero, zero], [zero, c, -x * s], [zero, x * s, c]]
+    if y:
+        return [[c, zero, y * s], [zero, one, zero], [-y * s, zero, c]]
+    return [[c, -z * s, zero], [z * s, c, zero], [zero, zero, one]]
+
+
+_MERGES = ("kind", "all", "none")
+
+
+def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "kind") -> Derivation:
+    """The symbolic Newton-Euler derivation for ``chain`` (see the module docstring).
+
+    ``merge``: ``"kind"`` merges proportional terms within a kind (the paper's
+    taxonomy), ``"all"`` across kinds too (the smallest basis), ``"none"`` keeps every
+    distinct monomial as its own subsystem (the largest).
+    """
+    if merge not in _MERGES:
+        raise ValueError(f"merge must be one of {_MERGES}, got {merge!r}")
+    from sympy import QQ
+    from sympy.polys.rings import ring
+
+    t0 = time.perf_counter()
+    n = chain.dof
+    lumped = lumped_parameters(chain)
+    params = []
+    for i in range(n):
+        for name in LINK_PARAMETERS:
+            if structural and name != "m" and lumped[i][name] == 0.0:
+                continue
+            params.append(f"{name}{i + 1}")
+    params += [f"{name}{i + 1}" for i in range(n) for name in MOTOR_PARAMETERS]
+    atoms = [f"{k}{i + 1}" for k in ("c", "s", "d", "a", "g") for i in range(n)]
+    R, *gens = ring(",".join(atoms + params), QQ)
+    c, s, d, a, sg = (gens[k * n : (k + 1) * n] for k in range(5))
+    pg = dict(zip(params, gens[5 * n :], strict=True))
+    zero, one = R.zero, R.one
+    n_atoms = 5 * n
+    s_index = [n + i for i in range(n)]
+
+    def reduce(p):
+        # s_i^2 -> 1 - c_i^2 until no s exponent is 2 or more.
+        if not any(m[k] >= 2 for m in p for k in s_index):
+            return p
+        out = {}
+        stack = list(p.items())
+        while stack:
+            m, cf = stack.pop()
+            for i, k in enumerate(s_index):
+                if m[k] >= 2:
+                    m1 = list(m)
+                    m1[k] -= 2
+                    stack.append((tuple(m1), cf))
+                    m1[i] += 2  # c_i is atom i
+                    stack.append((tuple(m1), -cf))
+                    break
+            else:
+                out[m] = out.get(m, QQ.zero) + cf
+        return R({m: v for m, v in out.items() if v})
+
+    def mv(M, v):
+        return [reduce(sum((M[r][k] * v[k] for k in range(3)), zero)) for r in range(3)]
+
+    def mtv(M, v):
+        return [reduce(sum((M[k][r] * v[k] for k in range(3)), zero)) for r in range(3)]
+
+    def cross(u, v):
+        return [
+            reduce(u[1] * v[2] - u[2] * v[1]),
+            reduce(u[2] * v[0] - u[0] * v[2]),
+            reduce(u[0] * v[1] - u[1] * v[0]),
+        ]
+
+    def add(*vs):
+        return [sum((v[k] for v in vs), zero) for k in range(3)]
+
+    def scale(x, v):
+        return [reduce(x * vk) for vk in v]
+
+    def const(v):
+        return [R(QQ(_rational(x).numerator, _rational(x).denominator)) for x in v]
+
+    def par(name, i):
+        return pg.get(f"{name}{i + 1}", zero)
+
+    rots = [_rotation(chain.axes[i], c[i], s[i], one, zero) for i in range(n)]
+    axes = [const(chain.axes[i]) for i in range(n)]
+    origins = [const(chain.origins[i]) for i in range(n)]
+    g = _rational(gravity)
+    w, dw, dv = [zero] * 3, [zero] * 3, [zero, zero, R(QQ(g.numerator, g.denominator))]
+    frames = []
+    for i in range(n):
+        p = origins[i]
+        lin = add(dv, cross(dw, p), cross(w, cross(w, p)))
+        dv_i = mtv(rots[i], lin)
+        w_prev = mtv(rots[i], w)
+        zq = scale(d[i], axes[i])
+        w_i = add(w_prev, zq)
+        dw_i = add(mtv(rots[i], dw), cross(w_prev, zq), scale(a[i], axes[i]))
+        frames.append((w_i, dw_i, dv_i))
+        w, dw, dv = w_i, dw_i, dv_i
+
+    torques = [None] * n
+    f_next, n_next = [zero] * 3, [zero] * 3
+    for i in reversed(range(n)):
+        w_i, dw_i, dv_i = frames[i]
+        h = [par("hx", i), par("hy", i), par("hz", i)]
+        J = [
+            [par("Ixx", i), par("Ixy", i), par("Ixz", i)],
+            [par("Ixy", i), par("Iyy", i), par("Iyz", i)],
+            [par("Ixz", i), par("Iyz", i), par("Izz", i)],
+        ]
+        m = par("m", i)
+        F = add(scale(m, dv_i), cross(dw_i, h), cross(w_i, cross(w_i, h)))
+        Jw = [sum((J[r][k] * w_i[k] for k in range(3)), zero) for r in range(3)]
+        Jdw = [sum((J[r][k] * dw_i[k] for k in range(3)), zero) for r in range(3)]
+        N = add(Jdw, cross(w_i, Jw), cross(h, dv_i))
+        if i + 1 < n:
+            f_child = mv(rots[i + 1], f_next)
+            n_child = mv(rots[i + 1], n_next)
+            f_i = add(F, f_child)
+            n_i = add(N, n_child, cross(origins[i + 1], f_child))
+        else:
+            f_i, n_i = F, N
+        tau = sum((axes[i][k] * n_i[k] for k in range(3)), zero)
+        tau += par("A", i) * a[i] + par("B", i) * d[i] + par("Fc", i) * sg[i]
+        torques[i] = reduce(tau)
+        f_next, n_next = f_i, n_i
+
+    subsystems, raw = [], []
+    for i in range(n):
+        forms: dict[tuple, dict[str, Fraction]] = {}
+        for mono, cf in torques[i].items():
+            state, which = mono[:n_atoms], mono[n_atoms:]
+            (k,) = [j for j, e in enumerate(which) if e]  # linear in the parameters
+            frac = Fraction(int(cf.numerator), int(cf.denominator))
+            forms.setdefault(state, {})[params[k]] = frac
+        raw.append(len(forms))
+        groups: dict[tuple, dict] = {}
+        for state, form in sorted(forms.items()):
+            form = {k: v for k, v in form.items() if v}
+            if not form:
+                continue
+            kind = _kind(state, n)
+            lead = min(form)
+            ratio = form[lead]
+            normalized = tuple(sorted((k, v / ratio) for k, v in form.items()))
+            key = {"kind": (kind, normalized), "all": normalized, "none": state}[merge]
+            grp = groups.setdefault(key, {"kind": kind, "terms": [], "weight": {k: v / ratio for k, v in form.items()}})
+            if grp["kind"] != kind:
+                grp["kind"] = "mixed"
+            grp["terms"].append((list(state), ratio))
+        ordered = sorted(groups.values(), key=lambda g: (KINDS.index(g["kind"]), g["terms"][0][0]))
+        subsystems.append(
+            tuple(
+                {
+                    "kind": g["kind"],
+                    "terms": [(e, str(r)) for e, r in g["terms"]],
+                    "weight": {k: str(v) for k, v in sorted(g["weight"].items())},
+                }
+                for g in ordered
+            )
+        )
+    return Derivation(n, tuple(params), tuple(subsystems), tuple(raw), time.perf_counter() - t0)
+
+
+def _kind(state: tuple, n: int) -> str:
+    d = state[2 * n : 3 * n]
+    a = state[3 * n : 4 * n]
+    sg = state[4 * n : 5 * n]
+    if any(sg) or (sum(d) == 1 and not any(state[: 2 * n]) and not any(a)):
+        return "friction"
+    if any(a):
+        return "inertia"
+    if sum(d) == 2:
+        return "centripetal" if max(d) == 2 else "coriolis"
+    return "gravity"
+
+
+# ------------------------------------------------------------------ generated code
+_TEMPLATE = '''"""Generated by felnn.symbolic (version {version}); do not edit. Key {key}."""
+
+import torch
+
+N = {n}
+SIZES = {sizes}
+KINDS = {kinds}
+NAMES = {names}
+WEIGHTS = {weights}
+# Monomials as a tree: monomial k (k >= 1) = monomial PARENT[k] * atom ATOM[k]; 0 is 1.
+# Atoms: 0 = one, then cos q, sin q, qd, qdd, sig(qd), n of each. LEVELS[d] monomials
+# have d factors, so each level is one gather and one product over the level before.
+PARENT = {parent}
+ATOM = {atom}
+LEVELS = {levels}
+# One row per (subsystem, monomial): joint, subsystem index, ratio, monomial.
+TERMS = {terms}
+
+
+def tables(device=None, dtype=torch.float64):
+    """Index tables for ``features``, on a device and dtype."""
+    joint = torch.tensor([t[0] for t in TERMS], device=device)
+    offsets = torch.tensor([0, *SIZES], device=device).cumsum(0)
+    column = offsets[joint] + torch.tensor([t[1] for t in TERMS], device=device)
+    ratio = torch.tensor([t[2] for t in TERMS], dtype=dtype, device=device)
+    mono = torch.tensor([t[3] for t in TERMS], device=device)
+    parent = torch.tensor(PARENT, device=device)
+    atom = torch.tensor(ATOM, device=device)
+    return column, ratio, mono, parent, atom
+
+
+def features(q, qd, qdd, sign_width, tabs):
+    """Subsystem outputs, one (..., SIZES[j]) tensor per joint."""
+    column, ratio, mono, parent, atom = tabs
+    batch = q.shape[:-1]
+    q, qd, qdd = (x.reshape(-1, N).T for x in (q, qd, qdd))
+    # Monomials along dim 0, states along dim 1: every gather copies whole rows.
+    atoms = torch.cat(
+        [torch.ones_like(q[:1]), torch.cos(q), torch.sin(q), qd, qdd, torch.tanh(qd / sign_width)], dim=0
+    )
+    m = torch.empty(len(PARENT), q.shape[1], dtype=q.dtype, device=q.device)
+    m[0] = 1.0
+    start = 1
+    for count in LEVELS[1:]:
+        stop = start + count
+        torch.mul(m[parent[start:stop]], atoms[atom[start:stop]], out=m[start:stop])
+        start = stop
+    out = torch.zeros(sum(SIZES), q.shape[1], dtype=q.dtype, device=q.device)
+    out.index_add_(0, column, m[mono] * ratio[:, None])
+    return tuple(f.T.reshape(*batch, f.shape[0]) for f in out.split(SIZES, dim=0))
+'''
+
+
+def _atom_names(n: int) -> list[str]:
+    return [f"{k}{i + 1}" for k in ("C", "S", "d", "dd", "sig") for i in range(n)]
+
+
+def _monomial_name(exps, n) -> str:
+    names = _atom_names(n)
+    parts = []
+    for k, e in enumerate(exps):
+        if e:
+            parts.append(names[k] if e == 1 else f"{names[k]}^{e}")
+    return "*".join(parts) or "1"
+
+
+def _render(derivation: Derivation, key: str) -> str:
+    n = derivation.n
+    rows, names, kinds, weights = [], [], [], []
+    for j, subs in enumerate(derivation.subsystems):
+        names.append([])
+        kinds.append([])
+        weights.append([])
+        for k, sub in enumerate(subs):
+            text = []
+            for exps, ratio in sub["terms"]:
+                factors = tuple(1 + a for a, e in enumerate(exps) for _ in range(e))
+                rows.append((j, k, float(Fraction(ratio)), factors))
+                r = Fraction(ratio)
+                text.append(("" if r == 1 else f"{r}*") + _monomial_name(exps, n))
+            names[j].append(" + ".join(text))
+            kinds[j].append(sub["kind"])
+            weights[j].append(sub["weight"])
+    # Close the monomials under dropping their last factor, then number them by degree.
+    monos = {()}
+    for *_, factors in rows:
+        for d in range(1, len(factors) + 1):
+            monos.add(factors[:d])
+    ordered = sorted(monos, key=lambda f: (len(f), f))
+    index = {f: i for i, f in enumerate(ordered)}
+    parent = [0] + [index[f[:-1]] for f in ordered[1:]]
+    atom = [0] + [f[-1] for f in ordered[1:]]
+    levels = [sum(1 for f in ordered if len(f) == d) for d in range(max(len(f) for f in ordered) + 1)]
+    terms = [[j, k, r, index[f]] for j, k, r, f in rows]
+    sizes = tuple(len(s) for s in derivation.subsystems)
+    return _TEMPLATE.format(
+        version=_GENERATOR_VERSION, key=key, n=n, sizes=sizes, kinds=json.dumps(kinds), names=json.dumps(names),
+        weights=json.dumps(weights), parent=parent, atom=atom, levels=levels, terms=json.dumps(terms),
+    )  # fmt: skip
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("FELNN_CACHE")
+    return Path(root) if root else Path(tempfile.gettempdir()) / "felnn_cache"
+
+
+def _description_key(chain, gravity: float, structural: bool, merge: str) -> str:
+    text = json.dumps(
+        {"origins": chain.origins, "axes": chain.axes, "structural": structural, "gravity": gravity, "merge": merge,
+         "zeros": [[k for k, v in p.items() if v == 0.0] for p in lumped_parameters(chain)] if structural else None,
+         "version": _GENERATOR_VERSION},
+        sort_keys=True,
+    )  # fmt: skip
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class SymbolicBasis:
+    """The generated basis: ``basis(q, qd, qdd)`` -> one (..., sizes[j]) tensor per joint.
+
+    Attributes:
+        sizes: Subsystems per joint.
+        names: Readable formula of each subsystem, per joint (C2 = cos q2, S2 = sin q2,
+            d2 = qd2, dd2 = qdd2, sig2 = tanh(qd2 / sign_width)).
+        kinds: The kind of each subsystem, per joint (:data:`KINDS`).
+        weight_forms: The weight of each subsystem as a linear form in the physical
+            parameters (name -> coefficient), before division by the motor gain.
+        path: The generated module on disk.
+        seconds: Time the derivation took (0 when loaded from the cache).
+    """
+
+    def __init__(self, module, path: Path, sign_width: float, seconds: float) -> None:
+        self._module = module
+        self.path = path
+        self.sign_width = sign_width
+        self.seconds = seconds
+        self.sizes = tuple(module.SIZES)
+        self.names = tuple(tuple(x) for x in module.NAMES)
+        self.kinds = tuple(tuple(x) for x in module.KINDS)
+        self.weight_forms = tuple(tuple(x) for x in module.WEIGHTS)
+        self._tables: dict = {}
+        #: States per evaluation chunk on large batches.
+        self.chunk = 4096
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.sizes)
+
+    def counts(self) -> dict:
+        """Subsystems per joint and per kind."""
+        per_kind = {k: sum(row.count(k) for row in self.kinds) for k in KINDS}
+        return {"total": sum(self.sizes), "per_joint": list(self.sizes), "per_kind": per_kind}
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        n = self.n_joints
+        for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+            if x.shape[-1:] != (n,):
+                raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
+        q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
+        key = (q.device, q.dtype)
+        if key not in self._tables:
+            self._tables[key] = self._module.tables(q.device, q.dtype)
+        tabs, width = self._tables[key], self.sign_width
+        batch = q.shape[:-1]
+        flat = [x.reshape(-1, n) for x in (q, qd, qdd)]
+        if flat[0].shape[0] <= self.chunk:
+            return self._module.features(q, qd, qdd, width, tabs)
+        # The monomial buffer is (monomials x states): chunks keep it in cache.
+        parts = [
+            self._module.features(*(x[k : k + self.chunk] for x in flat), width, tabs)
+            for k in range(0, flat[0].shape[0], self.chunk)
+        ]
+        return tuple(torch.cat(cols, 0).reshape(*batch, -1) for cols in zip(*parts, strict=True))
+
+    def true_weights(self, chain, motors, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
+        """Weights (V per unit subsystem) for a chain and its motors (``MotorParams``)."""
+        values = {}
+        for i, p in enumerate(lumped_parameters(chain)):
+            values.update({f"{k}{i + 1}": v for k, v in p.items()})
+        for i, m in enumerate(motors):
+            values.update({f"A{i + 1}": m.armature, f"B{i + 1}": m.viscous, f"Fc{i + 1}": m.coulomb})
+        out = []
+        for j, forms in enumerate(self.weight_forms):
+            gain = motors[j].gain
+            out.append(
+                torch.tensor(
+                    [sum(float(Fraction(c)) * values[k] for k, c in form.items()) / gain for form in forms], dtype=dtype
+                )
+            )
+        return tuple(out)
+
+    def __repr__(self) -> str:
+        return f"SymbolicBasis(sizes={self.sizes}, path={str(self.path)!r})"
+
+
+def symbolic_basis(
+    chain,
+    *,
+    gravity: float = 9.81,
+    structural: bool = True,
+    merge: str = "kind",
+    sign_width: float = 0.05,
+    cache_dir: str | Path | None = None,
+    regenerate: bool = False,
+) -> SymbolicBasis:
+    """Derive (or load from the cache) the subsystem basis of ``chain``.
+
+    Args:
+        chain: A :class:`felnn.plant.chain.Chain` (revolute joints about coordinate axes,
+            link frames parallel to the world at q = 0).
+        gravity: Gravitational acceleration along -z (m/s^2).
+        structural: Treat parameters that are exactly zero in ``chain`` as zero.
+        merge: ``"kind"``, ``"all"`` or ``"none"`` (see :func:`derive`).
+        sign_width: Width of the smooth Coulomb sign (rad/s).
+        cache_dir: Where generated modules live; default ``$FELNN_CACHE`` or the
+            system temp folder.
+        regenerate: Derive again even if a cached module exists.
+    """
+    if not sign_width > 0:
+        raise ValueError(f"sign_width must be positive, got {sign_width!r}")
+    if merge not in _MERGES:
+        raise ValueError(f"merge must be one of {_MERGES}, got {merge!r}")
+    key = _description_key(chain, gravity, structural, merge)
+    folder = Path(cache_dir) if cache_dir is not None else _cache_dir()
+    path = folder / f"basis_{chain.dof}dof_{key}.py"
+    seconds = 0.0
+    if regenerate or not path.exists():
+        derivation = derive(chain, gravity, structural, merge)
+        seconds = derivation.seconds
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(_render(derivation, key))
+        tmp.replace(path)
+    spec = importlib.util.spec_from_file_location(f"felnn_generated_{key}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return SymbolicBasis(module, path, sign_width, seconds)
