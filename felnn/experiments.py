@@ -152,17 +152,18 @@ class ExperimentConfig:
             raise ValueError(f"checkpoint_every must be a positive integer, got {self.checkpoint_every!r}")
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> ExperimentConfig:
-        """The paper's experiments (REFERENCE section 1), with optional overrides."""
+    def preset(cls, preset: str, /, **overrides) -> ExperimentConfig:
+        """The paper's experiments (REFERENCE section 1), with optional overrides
+        (including ``name``, the run's output folder)."""
         presets = {
             "exp1": {"name": "exp1", "kp": 60.0, "kd": 1.2, "tau": 1000.0},
             "exp2": {"name": "exp2", "kp": 60.0, "kd": 1.2, "tau": "table2"},
             "exp3": {"name": "exp3", "kp": 20.0, "kd": 0.4, "tau": "table2"},
             "exp4": {"name": "exp4", "kp": 60.0, "kd": 1.2, "tau": "table2", "payload_at": 150},
         }
-        if name not in presets:
-            raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
-        return cls.from_dict({**presets[name], **overrides})
+        if preset not in presets:
+            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(presets)}")
+        return cls.from_dict({**presets[preset], **overrides})
 
     @classmethod
     def from_dict(cls, values: dict) -> ExperimentConfig:

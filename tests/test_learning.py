@@ -83,6 +83,7 @@ def test_config_rejects_unknown_keys_and_bad_values():
         ExperimentConfig.preset("exp1", tau=-3.0)
     assert ExperimentConfig.preset("exp4").payload_at == 150
     assert ExperimentConfig.preset("exp3").kp == 20.0
+    assert ExperimentConfig.preset("exp2", name="mine").name == "mine"
 
 
 def test_cli_rejects_negative_tau(capsys):

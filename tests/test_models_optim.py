@@ -154,3 +154,19 @@ def test_model_table():
     assert isinstance(felnn.make_model("mlp", hidden=8), MLPInverseDynamics)
     with pytest.raises(ValueError, match="unknown model 'cnn'"):
         felnn.make_model("cnn")
+
+
+@pytest.mark.parametrize("module", ["features", "models", "optim", "control", "learning", "trajectory", "symbolic"])
+def test_learner_modules_never_import_the_plant(module):
+    """The learner sees only the desired trajectory, measurements and V_f."""
+    import ast
+    from pathlib import Path
+
+    source = (Path(felnn.__file__).parent / f"{module}.py").read_text()
+    imported = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            imported.add(node.module)
+        elif isinstance(node, ast.Import):
+            imported |= {a.name for a in node.names}
+    assert not {m for m in imported if m.startswith("felnn.plant") or m == "pybullet"}, imported

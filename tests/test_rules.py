@@ -1,6 +1,8 @@
 """The FEL rule family: normalized subsystems, NLMS and RLS against textbook updates,
 and on the plant against the paper's rule."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -199,3 +201,24 @@ def test_unstable_settings_stop_cleanly_with_outputs_kept(tmp_path, rule, settin
     assert (tmp_path / "exp2" / "results.json").exists()
     ck = torch.load(tmp_path / "exp2" / "checkpoint.pt", weights_only=True)
     assert all(torch.isfinite(t).all() for t in ck["model"].values())
+
+
+@pytest.mark.parametrize("rule", ["paper", "normalized", "nlms", "rls", "adam"])
+def test_cli_runs_each_rule_and_checkpoints_its_state(tmp_path, rule):
+    from felnn.cli import main as cli_main
+
+    args = ["run", "exp2", "--rule", rule, "--repetitions", "2", "--logdir", str(tmp_path), "--name", f"r_{rule}",
+            "--quiet", "--no-figures", "--set", "nlms_mu=0.02", "--train", "exciting"]  # fmt: skip
+    assert cli_main(args) == 0
+    res = json.loads((tmp_path / f"r_{rule}" / "results.json").read_text())
+    assert res["config"]["rule"] == rule and res["config"]["nlms_mu"] == 0.02 and res["config"]["train"] == "exciting"
+    ck = torch.load(tmp_path / f"r_{rule}" / "checkpoint.pt", weights_only=True)
+    if rule == "rls":
+        assert all(s["P"].shape == (n, n) for s, n in zip(ck["optimizer"]["state"].values(), (17, 16, 10)))
+
+
+def test_cli_rejects_a_bad_setting(capsys):
+    from felnn.cli import main as cli_main
+
+    assert cli_main(["run", "exp2", "--set", "rls_forgetting=1.5", "--repetitions", "1"]) == 2
+    assert "rls_forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
