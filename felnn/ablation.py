@@ -256,6 +256,7 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
         result["payload_spike"] = post[0] / before
         # PD and computed torque run one repetition with the payload: they cannot adapt.
         result["payload_recovery"] = _first_at_or_below(post, RECOVERY_FACTOR * before) if n_after > 1 else None
+        result["payload_recovery_2x"] = _first_at_or_below(post, 2.0 * before) if n_after > 1 else None
         result["adapts"] = n_after > 1
         result["stopped"] = after.stopped
     plant.close()
@@ -354,7 +355,7 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
             row = {"learner": learner, "condition": condition, "seeds": len(mine),
                    "stopped": [j["stopped"] for j in mine if j["stopped"]]}  # fmt: skip
             for key in ("train_rel", "test_rel", "reps_to_10x", "reps_to_100x", "payload_recovery",
-                        "payload_spike", "ms_ff", "ms_fb", "ms_total"):  # fmt: skip
+                        "payload_recovery_2x", "payload_spike", "ms_ff", "ms_fb", "ms_total"):  # fmt: skip
                 row[key] = _stats([j.get(key) for j in mine])
             if all("weight_rel_error" in j for j in mine) and mine:
                 row["weight_rel_error"] = _stats([sum(j["weight_rel_error"]) / 3 for j in mine])
@@ -382,12 +383,16 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
 
 def _main_table(rows: list[dict]) -> str:
     lines = [
-        "| condition | learner | train MSE / PD | test MSE / PD | reps to 10x | payload recovery (reps) "
+        "| condition | learner | train MSE / PD | test MSE / PD | reps to 10x | payload: reps to 2x / to 1.1x "
         "| ms V_i (V²) | ms V_f (V²) | ms V (V²) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        recovery = _fmt(r["payload_recovery"], integer=True) if r["adapts"] else "n/a (fixed)"
+        recovery = (
+            f"{_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)}"
+            if r["adapts"]
+            else "n/a (fixed)"
+        )
         lines.append(
             f"| {r['condition']} | {r['learner']} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
             f"| {_fmt(r['reps_to_10x'], integer=True)} | {recovery} "
@@ -398,8 +403,8 @@ def _main_table(rows: list[dict]) -> str:
 
 def _rules_table(rows: list[dict]) -> str:
     lines = [
-        "| condition | rule | reps to 10x | reps to 100x | final MSE / PD | test MSE / PD | payload recovery (reps) "
-        "| weight error |",
+        "| condition | rule | reps to 10x | reps to 100x | final MSE / PD | test MSE / PD "
+        "| payload: reps to 2x / to 1.1x | weight error |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -409,7 +414,8 @@ def _rules_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['condition']} | {rule} | {_fmt(r['reps_to_10x'], integer=True)} "
             f"| {_fmt(r['reps_to_100x'], integer=True)} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
-            f"| {_fmt(r['payload_recovery'], integer=True)} | {_fmt(r['weight_rel_error'])} |"
+            f"| {_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)} "
+            f"| {_fmt(r['weight_rel_error'])} |"
         )
     return "\n".join(lines) + "\n"
 

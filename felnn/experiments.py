@@ -64,7 +64,7 @@ class ExperimentConfig:
         nlms_eps: NLMS regularizer (units of ||f / s||^2).
         rls_forgetting: RLS forgetting factor per control period.
         rls_delta: RLS initial covariance (V^2 per scaled weight^2).
-        rls_max_trace: RLS covariance trace bound; None: the initial trace.
+        rls_regularized: RLS forgets towards its prior (bounded covariance) or plainly.
         adam_lr: Adam learning rate.
         seed: Seed for torch and random (MLP initialization).
         logdir: Root of the outputs.
@@ -94,7 +94,7 @@ class ExperimentConfig:
     nlms_eps: float = 1.0
     rls_forgetting: float = 0.9995
     rls_delta: float = 0.03
-    rls_max_trace: float | None = None
+    rls_regularized: bool = True
     adam_lr: float = 1e-3
     seed: int = 0
     logdir: str = "runs"
@@ -138,8 +138,8 @@ class ExperimentConfig:
             raise ValueError(f"rls_forgetting must be in (0, 1], got {self.rls_forgetting!r}")
         if not (isinstance(self.nlms_eps, (int, float)) and self.nlms_eps >= 0):
             raise ValueError(f"nlms_eps must be non-negative, got {self.nlms_eps!r}")
-        if self.rls_max_trace is not None and not self.rls_max_trace > 0:
-            raise ValueError(f"rls_max_trace must be positive or None, got {self.rls_max_trace!r}")
+        if not isinstance(self.rls_regularized, bool):
+            raise ValueError(f"rls_regularized must be true or false, got {self.rls_regularized!r}")
         if self.payload_at is not None and not (0 <= self.payload_at):
             raise ValueError(f"payload_at must be a non-negative repetition index, got {self.payload_at!r}")
         if not (self.payload_mass >= 0 and math.isfinite(self.payload_mass)):
@@ -207,7 +207,7 @@ def make_learning_rule(config: ExperimentConfig, model, train: Trajectory) -> to
     kwargs = {
         "normalized": {"tau": config.rule_tau},
         "nlms": {"mu": config.nlms_mu, "eps": config.nlms_eps},
-        "rls": {"forgetting": config.rls_forgetting, "delta": config.rls_delta, "max_trace": config.rls_max_trace},
+        "rls": {"forgetting": config.rls_forgetting, "delta": config.rls_delta, "regularized": config.rls_regularized},
     }[config.rule]
     return make_optimizer(config.rule, model.parameters(), dt=dt, scales=scales, **kwargs)
 

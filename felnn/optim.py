@@ -281,24 +281,30 @@ class RLSOptimizer(FELOptimizer):
     """Recursive least squares with forgetting, driven by the feedback voltage.
 
     Per weight vector (joint), in the coordinates u = s * w of the scaled regressor
-    z = f / s, with the a-priori error e = V_f:
+    z = f / s, with the a-priori error e = V_f, RLS in information form:
 
-        k = P z / (lam + z' P z),   u <- u + k e,   P <- (P - k z' P) / lam
+        R <- lam R + (1 - lam) / delta * I + z z',   u <- u + R^-1 z e
 
-    and the covariance trace clipped to ``max_trace`` after each step, so that P cannot
-    wind up while the excitation is poor (a pause, a slow stretch). Since g = -f e, the
-    step is computed from the gradient: u <- u - P (g / s) / (lam + z' P z).
+    With ``regularized=False`` the middle term is dropped: that is textbook exponentially
+    weighted RLS (k = P z / (lam + z' P z), P = R^-1), whose covariance P grows as
+    lam^-t in every direction the movement does not excite and winds up. The
+    regularized form forgets towards the prior instead of towards nothing: without
+    excitation R relaxes to I / delta, so P <= delta * I in every direction at all
+    times, and the gain in a weakly excited direction can never exceed the first
+    step's (a continuous form of the regularized covariance reset). Since g = -f e,
+    the step is computed from the gradient: u <- u - R^-1 (g / s).
 
     Args:
         params: Parameters (one linear neuron each).
         forgetting: lam in (0, 1]; the memory is about dt / (1 - lam) seconds.
-        delta: Initial covariance P = delta * I (V^2 per unit of u^2): the prior
-            uncertainty of each scaled weight.
-        max_trace: Upper bound on trace(P); None: delta times the number of weights.
+        delta: Prior covariance P = delta * I of each scaled weight (V^2 per unit
+            of u^2), at the start and as the limit without excitation.
+        regularized: Forget towards the prior (default) or plainly.
         dt: Control period (s), kept for the family's interface.
         scales: Optional subsystem sizes, one positive tensor per parameter.
 
-    Per-parameter state: ``state[p]["P"]``, shape (m, m).
+    Per-parameter state: ``state[p]["R"]``, the information matrix, shape (m, m);
+    :meth:`covariance` gives P = R^-1.
     """
 
     rule = "rls"
@@ -307,51 +313,50 @@ class RLSOptimizer(FELOptimizer):
     def __init__(
         self,
         params: Iterable,
-        forgetting: float = 0.999,
-        delta: float = 1.0,
-        max_trace: float | None = None,
+        forgetting: float = 0.9995,
+        delta: float = 0.03,
+        regularized: bool = True,
         dt: float = 0.01,
         scales=None,
     ):
         if not (isinstance(forgetting, (int, float)) and 0 < forgetting <= 1):
             raise ValueError(f"Invalid forgetting factor: {forgetting!r} (must be in (0, 1])")
-        _positive("initial covariance delta", delta)
-        if max_trace is not None:
-            _positive("max_trace", max_trace)
+        _positive("prior covariance delta", delta)
         defaults = {
             "tau": 1.0, "dt": float(dt), "scales": _as_tensors(scales),
-            "forgetting": float(forgetting), "delta": float(delta), "max_trace": max_trace,
+            "forgetting": float(forgetting), "delta": float(delta), "regularized": bool(regularized),
         }  # fmt: skip
         Optimizer.__init__(self, params, defaults)
 
-    def _covariance(self, p, group) -> torch.Tensor:
+    def _information(self, p, group) -> torch.Tensor:
         state = self.state[p]
-        if "P" not in state:
-            state["P"] = group["delta"] * torch.eye(p.numel(), dtype=p.dtype, device=p.device)
-        return state["P"]
+        if "R" not in state:
+            state["R"] = torch.eye(p.numel(), dtype=p.dtype, device=p.device) / group["delta"]
+        return state["R"]
+
+    def covariance(self, p: torch.Tensor) -> torch.Tensor:
+        """P = R^-1 of a parameter, shape (m, m)."""
+        group = next(g for g in self.param_groups if any(q is p for q in g["params"]))
+        return torch.linalg.inv(self._information(p, group))
 
     def _update(self, p, grad, f, group, i) -> None:
         if p.ndim != 1:
             raise ValueError(f"RLSOptimizer works on weight vectors, got a parameter of shape {tuple(p.shape)}")
         lam = group["forgetting"]
-        P = self._covariance(p, group)
+        R = self._information(p, group)
         s2 = self._scale_sq(p, group, i)
         if s2 is None:
             z, g = f, grad
         else:
             s = s2.sqrt()
             z, g = f / s, grad / s
-        pz = P.mv(z)
-        denom = lam + z.dot(pz).item()
-        du = P.mv(g)
+        R.mul_(lam).addr_(z, z)
+        if group["regularized"] and lam < 1.0:
+            R.diagonal().add_((1.0 - lam) / group["delta"])
+        du = torch.linalg.solve(R, g)
         if s2 is not None:
             du = du.div_(s)
-        p.add_(du, alpha=-1.0 / denom)
-        P.addr_(pz, pz, alpha=-1.0 / denom).div_(lam)
-        bound = group["max_trace"] if group["max_trace"] is not None else group["delta"] * p.numel()
-        trace = P.trace().item()
-        if trace > bound:
-            P.mul_(bound / trace)
+        p.sub_(du)
 
 
 #: Learning rules by name; ``"normalized"`` is :class:`FELOptimizer` with ``scales``.

@@ -44,28 +44,49 @@ def test_nlms_matches_the_textbook_update(rng):
 
 
 def test_rls_matches_the_textbook_update_and_identifies(rng):
+    """Plain exponentially weighted RLS, in covariance form, written in numpy."""
     w_true, fs = _vector_problem(rng, steps=60)
     w = torch.nn.Parameter(torch.zeros(5, dtype=torch.float64))
     lam, delta = 0.98, 1e6
-    _drive(RLSOptimizer([w], forgetting=lam, delta=delta, max_trace=1e12), w, w_true, fs)
+    _drive(RLSOptimizer([w], forgetting=lam, delta=delta, regularized=False), w, w_true, fs)
     wn, P = np.zeros(5), delta * np.eye(5)
     for f in fs.numpy():
         k = P @ f / (lam + f @ P @ f)
         wn = wn + k * (f @ w_true.numpy() - f @ wn)
         P = (P - np.outer(k, f @ P)) / lam
-    np.testing.assert_allclose(w.detach().numpy(), wn, rtol=1e-9)
+    np.testing.assert_allclose(w.detach().numpy(), wn, rtol=1e-8)
     assert torch.allclose(w.detach(), w_true, rtol=1e-4)  # exact data, weak prior: RLS identifies
 
 
-def test_rls_trace_stays_bounded_without_excitation():
+def test_regularized_rls_matches_its_information_form_by_hand(rng):
+    w_true, fs = _vector_problem(rng, steps=60)
+    s = torch.tensor([2.0, 1.0, 0.2, 1.5, 0.4], dtype=torch.float64)
+    w = torch.nn.Parameter(torch.zeros(5, dtype=torch.float64))
+    lam, delta = 0.95, 0.5
+    _drive(RLSOptimizer([w], forgetting=lam, delta=delta, scales=[s]), w, w_true, fs)
+    u, R, sn = np.zeros(5), np.eye(5) / delta, s.numpy()
+    for f in fs.numpy():
+        z = f / sn
+        e = f @ w_true.numpy() - z @ u
+        R = lam * R + (1 - lam) / delta * np.eye(5) + np.outer(z, z)
+        u = u + np.linalg.solve(R, z * e)
+    np.testing.assert_allclose(w.detach().numpy(), u / sn, rtol=1e-9)
+
+
+def test_regularized_rls_covariance_stays_bounded_without_excitation():
     w = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
+    plain = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
     opt = RLSOptimizer([w], forgetting=0.9, delta=1.0)
-    f = torch.zeros(4, dtype=torch.float64)
-    for _ in range(500):  # no excitation: plain RLS would grow P by 0.9^-500
-        w.grad = f.clone()
-        opt.step(features=[f])
-    assert opt.state[w]["P"].trace().item() <= 4.0 + 1e-12
-    assert torch.isfinite(opt.state[w]["P"]).all()
+    opt_plain = RLSOptimizer([plain], forgetting=0.9, delta=1.0, regularized=False)
+    f = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)  # excites one direction only
+    for _ in range(100):
+        for p, o in ((w, opt), (plain, opt_plain)):
+            p.grad = f * 0.0
+            o.step(features=[f])
+    eig = torch.linalg.eigvalsh(opt.covariance(w))
+    assert eig.max().item() <= 1.0 + 1e-12 and torch.isfinite(eig).all()
+    # Plain forgetting winds up: 0.9^-100 = 3.8e4 in the unexcited directions.
+    assert torch.linalg.eigvalsh(opt_plain.covariance(plain)).max().item() > 1e4
 
 
 @pytest.mark.parametrize("tau", [700.0, "table2"])
@@ -214,7 +235,7 @@ def test_cli_runs_each_rule_and_checkpoints_its_state(tmp_path, rule):
     assert res["config"]["rule"] == rule and res["config"]["nlms_mu"] == 0.02 and res["config"]["train"] == "exciting"
     ck = torch.load(tmp_path / f"r_{rule}" / "checkpoint.pt", weights_only=True)
     if rule == "rls":
-        assert all(s["P"].shape == (n, n) for s, n in zip(ck["optimizer"]["state"].values(), (17, 16, 10)))
+        assert all(s["R"].shape == (n, n) for s, n in zip(ck["optimizer"]["state"].values(), (17, 16, 10)))
 
 
 def test_cli_rejects_a_bad_setting(capsys):
@@ -222,3 +243,20 @@ def test_cli_rejects_a_bad_setting(capsys):
 
     assert cli_main(["run", "exp2", "--set", "rls_forgetting=1.5", "--repetitions", "1"]) == 2
     assert "rls_forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_regularization_is_what_keeps_low_forgetting_rls_stable():
+    """Forgetting 0.98 (a 0.5 s memory): plain RLS winds up in the weakly excited
+    directions and the arm diverges; forgetting towards the prior, it learns."""
+    tr = felnn.training_pattern()
+    with PumaPlant() as plant:
+        pd_mse = felnn.run(plant, None, PDController(60, 1.2), tr, 1).mse[0, 1]
+    out = {}
+    for regularized in (True, False):
+        config = ExperimentConfig.preset("exp2", rule="rls", rls_forgetting=0.98, rls_regularized=regularized)
+        model = BasisInverseDynamics()
+        with PumaPlant() as plant:
+            out[regularized] = felnn.run(plant, model, PDController(60, 1.2), tr, 3,
+                                         felnn.make_learning_rule(config, model, tr), keep_traces=())  # fmt: skip
+    assert out[True].stopped is None and out[True].mse[-1, 1] < 0.01 * pd_mse
+    assert out[False].stopped is not None and "diverged" in out[False].stopped
