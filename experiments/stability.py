@@ -22,7 +22,7 @@ SWEEPS = {
     "normalized": ("normalized", "rule_tau", [0.1, 0.3, 1.0, 3.0, 10.0], {}),
     "nlms": ("nlms", "nlms_mu", [0.01, 0.03, 0.1, 0.3, 1.0], {}),
     "rls": ("rls", "rls_forgetting", [0.9, 0.98, 0.995, 0.9995, 0.99995], {}),
-    "rls_unbounded": ("rls", "rls_forgetting", [0.9, 0.98, 0.995], {"rls_max_trace": 1e12}),
+    "rls_plain": ("rls", "rls_forgetting", [0.9, 0.98, 0.995], {"rls_regularized": False}),
     "rls_delta": ("rls", "rls_delta", [0.003, 0.03, 0.3, 3.0], {}),
 }
 
@@ -48,7 +48,7 @@ for condition in ("exp2", "exp3"):
             with felnn.PumaPlant() as plant:
                 h = felnn.run(plant, model, pd, train, args.repetitions, opt, keep_traces=())
             row = {
-                "condition": condition, "rule": rule, "setting": ", ".join(f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
+                "condition": condition, "rule": rule, "setting": ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
                 "stable": h.stopped is None, "repetitions_done": len(h),
                 "last_mse_over_pd": h.mse[-1, 1].item() / pd_mse if len(h) else None, "stopped": h.stopped,
             }  # fmt: skip

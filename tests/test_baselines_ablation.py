@@ -146,3 +146,12 @@ def test_ablation_notebook_executes(quick_ablation):
         del os.environ["FELNN_ABLATION_DIR"]
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
     assert not errors
+
+
+@pytest.mark.slow
+def test_full_length_rule_ablation(tmp_path):
+    """The paper's rule against RLS at full length, 5 seeds (about 15 minutes)."""
+    config = AblationConfig(learners=("basis", "basis_rls"), conditions=("exp2",), logdir=str(tmp_path))
+    rows = {r["learner"]: r for r in run_ablation(config)["rows"]}
+    assert rows["basis_rls"]["reps_to_10x"]["mean"] <= 2 and rows["basis"]["reps_to_10x"]["mean"] >= 20
+    assert rows["basis_rls"]["stopped"] == []

@@ -228,3 +228,19 @@ def test_sixdof_notebook_executes_on_small_sizes():
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs)
     assert "relative residual per joint" in text
+
+
+@pytest.mark.slow
+def test_sixdof_fel_full_run(tmp_path):
+    """experiments/sixdof_fel.py at full length: every rule cuts every joint's MSE."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "sixdof_fel.py"
+    subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], check=True)
+    res = json.loads((tmp_path / "results.json").read_text())
+    for rule in ("normalized", "nlms", "rls"):
+        assert res["rules"][rule]["stopped"] is None
+        assert min(res["rules"][rule]["ratio_to_pd"]) > 100
