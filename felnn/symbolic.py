@@ -433,7 +433,7 @@ class SymbolicBasis:
         self.weight_forms = tuple(tuple(x) for x in module.WEIGHTS)
         self._tables: dict = {}
         #: States per evaluation chunk on large batches.
-        self.chunk = 4096
+        self.chunk = 1024
 
     @property
     def n_joints(self) -> int:
