@@ -33,9 +33,9 @@ import torch
 
 from felnn.baselines import ComputedTorque, direct_inverse_learning
 from felnn.control import PDController
-from felnn.experiments import ExperimentConfig, evaluate, make_learning_rule
+from felnn.experiments import ExperimentConfig, evaluate, make_learning_rule, make_model_for
 from felnn.learning import run
-from felnn.models import BasisInverseDynamics, make_model
+from felnn.models import BasisInverseDynamics
 from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
 
 __all__ = ["CONDITIONS", "LEARNERS", "AblationConfig", "run_ablation", "run_job", "summarize"]
@@ -217,7 +217,7 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
                 start_repetition=mode_switch, reset=False)
         )  # fmt: skip
     else:
-        model = make_model("mlp", hidden=exp.mlp_hidden) if exp.model == "mlp" else make_model("basis")
+        model = make_model_for(exp)
         opt = make_learning_rule(exp, model, train)
         history = run(plant, model, pd, train, config.repetitions, opt, keep_traces=(), snapshot_every=10**9)
 
@@ -430,72 +430,66 @@ def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
 
 
 def _plots(config: AblationConfig, rows: list[dict], out: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from felnn.figures import _save, plt
 
     names = []
-    fig, axes = plt.subplots(1, len(config.conditions), figsize=(6 * len(config.conditions), 4.2), squeeze=False)
-    for ax, condition in zip(axes[0], config.conditions, strict=True):
-        for r in (r for r in rows if r["condition"] == condition):
-            color = None
-            for phase, start, end in (("curves", 1, config.repetitions),
-                                      ("payload_curves", config.repetitions + 1,
-                                       config.repetitions + config.payload_repetitions)):  # fmt: skip
-                curves = [c for c in r[phase] if c]
-                if not curves:
-                    continue
-                length = min(len(c) for c in curves)
-                stacked = torch.tensor([c[:length] for c in curves])
-                mean, low, high = stacked.mean(0), stacked.min(0).values, stacked.max(0).values
-                style = "-"
-                if not r["adapts"] or (r["learner"] == "direct_inverse" and phase == "payload_curves"):
-                    # A fixed controller repeats itself: its last repetition, drawn flat.
-                    style = ":" if not r["adapts"] else "-"
-                if length < end - start + 1:
-                    pad = end - start + 1 - length
-                    mean, low, high = (torch.cat([x, x[-1:].expand(pad)]) for x in (mean, low, high))
-                    style = ":"
-                x = range(start, end + 1)
-                label = r["learner"] if phase == "curves" else None
-                (line,) = ax.plot(x, mean, style, color=color, label=label)
-                color = line.get_color()
-                ax.fill_between(x, low, high, color=color, alpha=0.2)
-        if any(r["mode_switch"] for r in rows):
-            switch = next(r["mode_switch"] for r in rows if r["mode_switch"])
-            ax.axvline(switch + 0.5, color="0.5", lw=0.8, ls=":")
-            ax.text(switch + 0.5, 0.3, " direct inverse: control mode", fontsize=7, va="top", color="0.4")
-        ax.axvline(config.repetitions + 0.5, color="k", lw=0.8, ls="--")
-        ax.text(config.repetitions + 0.5, 1.0, " payload", fontsize=8, va="top")
-        ax.set_yscale("log")
-        ax.set_xlabel("repetition (6 s each)")
-        ax.set_ylabel("joint-2 MSE / PD alone")
-        ax.set_title(f"{condition}: learning curves (mean, min-max over seeds)")
-    axes[0][0].legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out / "learning_curves.png", dpi=110)
-    plt.close(fig)
-    names.append("learning_curves.png")
-
-    fig, axes = plt.subplots(1, len(config.conditions), figsize=(6 * len(config.conditions), 4.2), squeeze=False)
-    for ax, condition in zip(axes[0], config.conditions, strict=True):
-        for r in (r for r in rows if r["condition"] == condition and r["learner"] != "pd"):
-            stats = [r["generalization"][str(s)] for s in config.speeds]
-            if any(s["mean"] is None for s in stats):
-                continue
-            mean = [s["mean"] for s in stats]
-            yerr = [[m - s["min"] for m, s in zip(mean, stats, strict=True)],
-                    [s["max"] - m for m, s in zip(mean, stats, strict=True)]]  # fmt: skip
-            ax.errorbar(config.speeds, mean, yerr=yerr, marker="o", capsize=3, label=r["learner"])
-        ax.axhline(1.0, color="k", lw=0.8, ls=":")
-        ax.set_yscale("log")
-        ax.set_xlabel("speed / training speed")
-        ax.set_ylabel("joint-2 MSE / PD alone (unseen trajectories)")
-        ax.set_title(f"{condition}: unseen trajectories (mean over seeds, min-max bars)")
-    axes[0][0].legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out / "generalization.png", dpi=110)
-    plt.close(fig)
-    names.append("generalization.png")
+    for name, draw in (("learning_curves.png", _curve_panel), ("generalization.png", _generalization_panel)):
+        n = len(config.conditions)
+        fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.2), squeeze=False)
+        for ax, condition in zip(axes[0], config.conditions, strict=True):
+            draw(ax, config, [r for r in rows if r["condition"] == condition], condition)
+            ax.set_yscale("log")
+        axes[0][0].legend(fontsize=7, ncol=2)
+        _save(fig, out / name)
+        names.append(name)
     return names
+
+
+def _curve_panel(ax, config: AblationConfig, rows: list[dict], condition: str) -> None:
+    phases = (
+        ("curves", 1, config.repetitions),
+        ("payload_curves", config.repetitions + 1, config.repetitions + config.payload_repetitions),
+    )
+    for r in rows:
+        color = None
+        for phase, start, end in phases:
+            curves = [c for c in r[phase] if c]
+            if not curves:
+                continue
+            length = min(len(c) for c in curves)
+            stacked = torch.tensor([c[:length] for c in curves])
+            mean, low, high = stacked.mean(0), stacked.min(0).values, stacked.max(0).values
+            style = "-" if r["adapts"] else ":"
+            if length < end - start + 1:
+                # A fixed controller repeats itself: its last repetition, drawn flat.
+                pad = end - start + 1 - length
+                mean, low, high = (torch.cat([x, x[-1:].expand(pad)]) for x in (mean, low, high))
+                style = ":"
+            x = range(start, end + 1)
+            (line,) = ax.plot(x, mean, style, color=color, label=r["learner"] if phase == "curves" else None)
+            color = line.get_color()
+            ax.fill_between(x, low, high, color=color, alpha=0.2)
+    switch = next((r["mode_switch"] for r in rows if r["mode_switch"]), None)
+    if switch:
+        ax.axvline(switch + 0.5, color="0.5", lw=0.8, ls=":")
+        ax.text(switch + 0.5, 0.3, " direct inverse: control mode", fontsize=7, va="top", color="0.4")
+    ax.axvline(config.repetitions + 0.5, color="k", lw=0.8, ls="--")
+    ax.text(config.repetitions + 0.5, 1.0, " payload", fontsize=8, va="top")
+    ax.set_xlabel("repetition (6 s each)")
+    ax.set_ylabel("joint-2 MSE / PD alone")
+    ax.set_title(f"{condition}: learning curves (mean, min-max over seeds)")
+
+
+def _generalization_panel(ax, config: AblationConfig, rows: list[dict], condition: str) -> None:
+    for r in rows:
+        stats = [r["generalization"][str(s)] for s in config.speeds]
+        if r["learner"] == "pd" or any(s["mean"] is None for s in stats):
+            continue
+        mean = [s["mean"] for s in stats]
+        yerr = [[m - s["min"] for m, s in zip(mean, stats, strict=True)],
+                [s["max"] - m for m, s in zip(mean, stats, strict=True)]]  # fmt: skip
+        ax.errorbar(config.speeds, mean, yerr=yerr, marker="o", capsize=3, label=r["learner"])
+    ax.axhline(1.0, color="k", lw=0.8, ls=":")
+    ax.set_xlabel("speed / training speed")
+    ax.set_ylabel("joint-2 MSE / PD alone (unseen trajectories)")
+    ax.set_title(f"{condition}: unseen trajectories (mean over seeds, min-max bars)")

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from felnn.control import PDController
-from felnn.learning import History, _log
+from felnn.learning import History, _log, _start
 from felnn.models import BasisInverseDynamics
 from felnn.optim import FELOptimizer
 from felnn.trajectory import Trajectory
@@ -91,11 +91,7 @@ def direct_inverse_learning(
     n_samples, n, dt = len(trajectory), trajectory.n_joints, trajectory.dt
     update = optimizer.basis_updater(list(model.weights))
     q_des, qd_des = trajectory.q.tolist(), trajectory.qd.tolist()
-    if reset:
-        q = plant.reset(trajectory.q[0], trajectory.qd[0]).tolist()
-        feedback.reset(q)
-    else:
-        q = plant.measure().tolist()
+    q = _start(plant, trajectory, feedback, reset)
     hist = History()
     for r in range(repetitions):
         qs, vs = [q], []

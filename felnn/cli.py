@@ -77,12 +77,15 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
+def _given(args, keys: tuple[str, ...]) -> dict:
+    """The options among ``keys`` that were given on the command line."""
+    return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+
+
 def _ablate(args) -> int:
-    overrides = {
-        k: getattr(args, k)
-        for k in ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
-        if getattr(args, k) is not None
-    }
+    overrides = _given(
+        args, ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
+    )
     try:
         config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
     except ValueError as e:
@@ -104,12 +107,8 @@ def main(argv=None) -> int:
     if args.command == "ablate":
         return _ablate(args)
     if args.command == "run":
-        overrides = {
-            k: getattr(args, k)
-            for k in ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed", "payload_at",
-                      "checkpoint_every")
-            if getattr(args, k) is not None
-        }  # fmt: skip
+        overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
+                                  "payload_at", "checkpoint_every"))  # fmt: skip
         overrides.update(dict(args.set))
         if args.no_figures:
             overrides["figures"] = False

@@ -224,7 +224,8 @@ def _make_plant(config: ExperimentConfig):
     return PumaPlant(physics_dt=config.physics_dt, control_dt=config.control_dt)
 
 
-def _make_model(config: ExperimentConfig):
+def make_model_for(config: ExperimentConfig):
+    """The (fresh, untrained) model that ``config.model`` names."""
     if config.model == "mlp":
         return make_model("mlp", hidden=config.mlp_hidden)
     return make_model("basis")
@@ -321,7 +322,7 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     train = _TRAJECTORIES[config.train](config.control_dt)
     test = _TRAJECTORIES[config.test](config.control_dt) if config.test else None
     plant = _make_plant(config)
-    model = _make_model(config)
+    model = make_model_for(config)
     optimizer = make_learning_rule(config, model, train)
     pd = PDController(config.kp, config.kd, config.control_dt, velocity=config.velocity)
     ctrl = FELController(model, pd, config.feedback_delay)

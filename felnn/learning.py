@@ -124,6 +124,16 @@ def _log(writer, rep: int, model, mse, ms_ff, ms_fb, ms_total) -> None:
             writer.add_scalar(f"weights/{name}/norm", p.detach().norm().item(), rep)
 
 
+def _start(plant, trajectory: Trajectory, controller, reset: bool) -> list[float]:
+    """Measured angles at the start of a run: at the trajectory's start, at rest in its
+    state with the controller reset, or (``reset=False``) wherever the arm is now."""
+    if not reset:
+        return plant.measure().tolist()
+    q = plant.reset(trajectory.q[0], trajectory.qd[0]).tolist()
+    controller.reset(q)
+    return q
+
+
 def run(
     plant,
     model: nn.Module | None,
@@ -213,11 +223,7 @@ def run(
             samples = [(trajectory.q[k], trajectory.qd[k], trajectory.qdd[k]) for k in range(n_samples)]
     params = list(model.parameters()) if model is not None else []
 
-    if reset:
-        q = plant.reset(trajectory.q[0], trajectory.qd[0]).tolist()
-        ctrl.reset(q)
-    else:
-        q = plant.measure().tolist()
+    q = _start(plant, trajectory, ctrl, reset)
 
     hist = History()
     inv_n = 1.0 / n_samples
@@ -245,10 +251,9 @@ def run(
             else:
                 v_ff_t = model(*samples[k])
                 v_ff = v_ff_t.detach().to(torch.float64).tolist()
-                if learning:
-                    optimizer.zero_grad(set_to_none=True)
-                    fel_backward(v_ff_t, torch.tensor(v_fb, dtype=v_ff_t.dtype))
-                    optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+                fel_backward(v_ff_t, torch.tensor(v_fb, dtype=v_ff_t.dtype))
+                optimizer.step()
             v = [a + b for a, b in zip(v_ff, v_fb, strict=True)]
             for j in range(n):
                 e = qdk[j] - q[j]

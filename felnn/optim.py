@@ -159,18 +159,21 @@ class FELOptimizer(Optimizer):
             self._update(p, p.grad, f, group, i)
         return loss
 
-    def _per_param(self, key: str, p: torch.Tensor, group: dict, i: int, square: bool = False) -> torch.Tensor:
+    def _per_param(self, key: str, p: torch.Tensor, values, transform=None) -> torch.Tensor:
+        """``state[p][key]``: one of a group's per-parameter values, as a tensor shaped
+        like ``p`` (optionally transformed), made once per dtype."""
         state = self.state[p]
         t = state.get(key)
         if t is None or t.dtype != p.dtype:
-            src = group["scales" if key == "scale_sq" else key][i]
-            t = torch.as_tensor(src, dtype=p.dtype, device=p.device).expand_as(p).clone()
-            state[key] = t * t if square else t
-            t = state[key]
+            t = torch.as_tensor(values, dtype=p.dtype, device=p.device).expand_as(p).clone()
+            state[key] = t = transform(t) if transform is not None else t
         return t
 
+    def _tau_tensor(self, p, group, i) -> torch.Tensor:
+        return self._per_param("tau", p, group["tau"][i])
+
     def _scale_sq(self, p, group, i) -> torch.Tensor | None:
-        return None if group["scales"] is None else self._per_param("scale_sq", p, group, i, square=True)
+        return None if group["scales"] is None else self._per_param("scale_sq", p, group["scales"][i], torch.square)
 
     def _update(self, p: torch.Tensor, grad: torch.Tensor, f, group: dict, i: int) -> None:
         tau, dt = group["tau"], group["dt"]
@@ -180,7 +183,7 @@ class FELOptimizer(Optimizer):
         if isinstance(tau, (int, float)):
             p.add_(grad, alpha=-dt / tau)
         else:
-            p.addcdiv_(grad, self._per_param("tau", p, group, i), value=-dt)
+            p.addcdiv_(grad, self._tau_tensor(p, group, i), value=-dt)
 
     def basis_updater(
         self, weights: Sequence[torch.Tensor]
@@ -222,7 +225,7 @@ class FELOptimizer(Optimizer):
             if isinstance(tau, (int, float)):
                 fast.append((target, -dt / tau, None))
             else:
-                fast.append((target, -dt, self._per_param("tau", w, group, i)))
+                fast.append((target, -dt, self._tau_tensor(w, group, i)))
 
         def update_plain(features: Sequence[torch.Tensor], v_fb: Sequence[float]) -> None:
             for (target, scale, tau_t), f, v in zip(fast, features, v_fb, strict=True):
