@@ -4,7 +4,9 @@ basis against recursive Newton-Euler, per state, single-call and batched.
 Paper (1988): the basis took 0.08 s per evaluation against RNE's 0.04 s, with the
 argument that the basis would win on parallel hardware. Here, in one run:
 
-- the generated basis in torch (subsystems, then V = Phi . W), batched;
+- the generated basis in torch (subsystems, then V = Phi . W), batched, in two forms:
+  the plant's learner basis (proportional terms merged within a kind) and the paper's
+  form (``merge="compact"``, the one to set against its 942 subsystems);
 - PyBullet ``calculateInverseDynamics`` in a loop;
 - a batched torch RNE (``felnn.plant.rne``);
 - pinocchio's RNEA in a loop, when ``pinocchio`` is installed (``pip install pin``).
@@ -26,6 +28,7 @@ import torch
 from felnn.plant import PumaPlant
 from felnn.plant.chain import puma260_chain
 from felnn.plant.rne import rne
+from felnn.symbolic import symbolic_basis
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--sizes", default="1,1000,100000")
@@ -43,9 +46,15 @@ if args.device == "cuda":
 
 plant = PumaPlant(dof=6)
 chain = puma260_chain(plant.params, dof=6)
-basis = plant.basis()
-weights64 = plant.true_weights()
 gravity = plant.params.gravity
+paper_form = symbolic_basis(chain, gravity=gravity, sign_width=plant.params.coulomb_width)
+bases = {
+    f"generated basis, {sum(plant.basis().sizes)} merged (torch)": (plant.basis(), plant.true_weights()),
+    f"generated basis, {sum(paper_form.sizes)} paper form (torch)": (
+        paper_form,
+        paper_form.true_weights(chain, plant.params.motors_for(6)),
+    ),
+}
 
 
 def states(n, dtype, device):
@@ -80,19 +89,22 @@ def record(method, device, dtype, n, seconds, states_timed):
 
 for device in devices:
     for dtype in (torch.float64, torch.float32):
-        w = [x.to(dtype=dtype, device=device) for x in weights64]
         for n in sizes:
             q, qd, qdd = states(n, dtype, device)
             repeats = 20 if n <= 1000 else 3
+            for name, (basis, weights64) in bases.items():
+                w = [x.to(dtype=dtype, device=device) for x in weights64]
 
-            def basis_call(q=q, qd=qd, qdd=qdd, w=w):
-                return torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
+                def basis_call(q=q, qd=qd, qdd=qdd, w=w, basis=basis):
+                    return torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
+
+                with torch.no_grad():
+                    record(name, device, dtype, n, best_time(basis_call, device, repeats), n)
 
             def rne_call(q=q, qd=qd, qdd=qdd):
                 return rne(chain, q, qd, qdd, gravity)
 
             with torch.no_grad():
-                record("generated basis (torch)", device, dtype, n, best_time(basis_call, device, repeats), n)
                 record("Newton-Euler (torch, batched)", device, dtype, n, best_time(rne_call, device, repeats), n)
 
 # The per-state loops: float64 on the CPU only.
@@ -140,7 +152,7 @@ def ref_time(n):
 
 
 cpu = platform.processor() or platform.machine()
-print(f"# basis vs RNE, 6-DOF PUMA: {sum(basis.sizes)} subsystems; torch {torch.__version__}, "
+print(f"# basis vs RNE, 6-DOF PUMA; torch {torch.__version__}, "
       f"{torch.get_num_threads()} CPU threads, devices {devices}"
       + (f" ({torch.cuda.get_device_name(0)})" if "cuda" in devices else "")
       + f"; CPU {cpu}; pinocchio {pin_version or 'not installed'}")  # fmt: skip

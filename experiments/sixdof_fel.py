@@ -8,7 +8,11 @@ and RLS over the same normalized subsystems are run for comparison. The normaliz
 rule's tau must grow with the number of subsystems per joint (up to 38 here, against
 17 in Table 1): the 3-DOF default of 3 s makes joints 1-2 worse, 10 s does not.
 
-    python experiments/sixdof_fel.py [--repetitions 30] [--rules normalized,nlms,rls] [--out runs/sixdof]
+``--basis compact`` learns over the paper's form instead (915 subsystems, up to 285 per
+joint; ``felnn.symbolic_basis(chain)``), the setting of the paper's future work.
+
+    python experiments/sixdof_fel.py [--repetitions 30] [--rules normalized,nlms,rls]
+        [--basis merged|compact] [--rule-tau 10] [--rls-delta 0.03] [--out runs/sixdof]
 """
 
 import argparse
@@ -20,11 +24,15 @@ import torch
 import felnn
 from felnn.experiments import ExperimentConfig
 from felnn.figures import _save, plt
+from felnn.plant.chain import puma260_chain
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--repetitions", type=int, default=30)
 ap.add_argument("--rules", default="normalized,nlms,rls")
 ap.add_argument("--rule-tau", type=float, default=10.0, help="tau of the normalized rule (s); 3 s diverges here")
+ap.add_argument("--rls-delta", type=float, default=0.03, help="RLS prior variance (0.003 for --basis compact)")
+ap.add_argument("--basis", default="merged", choices=("merged", "compact"),
+                help="merged: PumaPlant(dof=6).basis() (160); compact: the paper's form (915)")  # fmt: skip
 ap.add_argument("--out", default="runs/sixdof")
 args = ap.parse_args()
 out = Path(args.out)
@@ -48,30 +56,41 @@ plant = felnn.PumaPlant(dof=6)
 train.check_limits(plant.params.limits_for(6))
 test.check_limits(plant.params.limits_for(6))
 pd = felnn.PDController(60.0, 1.2, n_joints=6)
-basis = plant.basis()
+if args.basis == "merged":
+    basis = plant.basis()
+else:
+    basis = felnn.symbolic_basis(
+        puma260_chain(plant.params, dof=6), gravity=plant.params.gravity,
+        sign_width=plant.params.coulomb_width,
+    )  # fmt: skip
 
 
 def evaluate(model, traj):
+    """MSE per joint (rad^2) of the second of two passes; inf where a pass diverged."""
     with felnn.PumaPlant(dof=6) as p:
-        return felnn.run(p, model, pd, traj, 2, keep_traces=()).mse[-1]
+        h = felnn.run(p, model, pd, traj, 2, keep_traces=())
+    return h.mse[-1] if h.stopped is None else torch.full((6,), float("inf"))
 
 
-results = {"counts": basis.counts(), "pd_train_mse": evaluate(None, train).tolist(),
+results = {"basis": args.basis, "counts": basis.counts(), "pd_train_mse": evaluate(None, train).tolist(),
            "pd_test_mse": evaluate(None, test).tolist(), "rules": {}}  # fmt: skip
 fig, ax = plt.subplots(figsize=(7, 4))
 for rule in args.rules.split(","):
     model = felnn.BasisInverseDynamics(basis)
-    opt = felnn.make_learning_rule(ExperimentConfig(rule=rule, rule_tau=args.rule_tau), model, train)
+    config = ExperimentConfig(rule=rule, rule_tau=args.rule_tau, rls_delta=args.rls_delta)
+    opt = felnn.make_learning_rule(config, model, train)
     with felnn.PumaPlant(dof=6) as p:
         h = felnn.run(p, model, pd, train, args.repetitions, opt, keep_traces=())
-        truth = p.true_weights()
+        truth = p.true_weights() if args.basis == "merged" else basis.true_weights(p._chain, p._motors)
     after_test = evaluate(model, test)
     pd_train = torch.tensor(results["pd_train_mse"])
+    diverged = torch.full((6,), float("inf"))  # a run that stopped in its first repetition
+    first, last = (h.mse[0], h.mse[-1]) if len(h) else (diverged, diverged)
     res = {
         "stopped": h.stopped,
-        "mse_first": h.mse[0].tolist(),
-        "mse_last": h.mse[-1].tolist(),
-        "ratio_to_pd": (pd_train / h.mse[-1]).tolist(),
+        "mse_first": first.tolist(),
+        "mse_last": last.tolist(),
+        "ratio_to_pd": (pd_train / last).tolist(),
         "test_mse_after": after_test.tolist(),
         "test_ratio_to_pd": (torch.tensor(results["pd_test_mse"]) / after_test).tolist(),
         "weight_rel_error": [((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, truth)],

@@ -326,7 +326,7 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     optimizer = make_learning_rule(config, model, train)
     pd = PDController(config.kp, config.kd, config.control_dt, velocity=config.velocity)
     ctrl = FELController(model, pd, config.feedback_delay)
-    history = History()
+    history = History.for_joints(train.n_joints)
     start, extra = 0, {}
     if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=True)

@@ -51,6 +51,11 @@ class History:
     traces: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
     stopped: str | None = None
 
+    @classmethod
+    def for_joints(cls, n: int) -> History:
+        """An empty history whose per-joint tensors have shape (0, n)."""
+        return cls(**{name: torch.zeros(0, n, dtype=torch.float64) for name in ("mse", "ms_ff", "ms_fb", "ms_total")})
+
     def __len__(self) -> int:
         return len(self.repetitions)
 
@@ -225,7 +230,7 @@ def run(
 
     q = _start(plant, trajectory, ctrl, reset)
 
-    hist = History()
+    hist = History.for_joints(n)
     inv_n = 1.0 / n_samples
     zeros = [0.0] * n
     for r in range(repetitions):

@@ -3,8 +3,8 @@
 The paper derived its 6-DOF PUMA basis with REDUCE (942 subsystems). Here sympy plays
 REDUCE's part, with the scaling advice of issue 5: not a Lagrangian, but a symbolic
 Newton-Euler recursion in the link frames, over a sparse polynomial ring
-Q[c_i, s_i, qd_i, qdd_i, sig_i, parameters], reducing s_i^2 = 1 - c_i^2 after every
-product. Each joint torque comes out as a sum of state monomials (the subsystems' raw
+Q[c_i, s_i, qd_i, qdd_i, sig_i, parameters], reducing one of s_i^2, c_i^2 with
+s_i^2 + c_i^2 = 1 after every product. Each joint torque comes out as a sum of state monomials (the subsystems' raw
 material) times linear forms in the physical parameters (the weights).
 
 Physical parameters per link i, in its own frame at joint i (the frame of
@@ -13,12 +13,18 @@ moment ``hx hy hz`` (= m c), inertia about the frame origin ``Ixx Ixy Ixz Iyy Iy
 per motor: armature ``A``, viscous ``B``, Coulomb ``Fc`` and the voltage gain C, by which
 each joint's weights are divided (the output is a voltage, as in Table 1).
 
-Subsystems: within one joint and one kind (inertia, centripetal, Coriolis, gravity,
-friction), monomials whose parameter forms are proportional are merged into one
-subsystem (sum of the monomials with the rational ratios), and forms that are
-identically zero are dropped. ``structural=True`` (default) treats the parameters that
-are exactly zero in the arm's description (products of inertia, off-plane centres of
-mass) as zero, the way Table 1 does; ``structural=False`` keeps all 10 per link.
+Subsystems: every nonzero term is a state monomial times a linear form; ``merge``
+decides which terms share one weight. The default, ``"compact"``, is the paper's form:
+trig atoms of parallel joints in absolute angles (C23 = cos(q2 + q3)), sines kept to
+any power (S2^2), and only terms that one trig or rate identity makes a single
+function merged (C2 C23 + S2 S23 = C3, and (qd2 + qd3)^2). On the 3-DOF PUMA it gives
+Table 1's 43 functions, one for one. ``"kind"`` merges every set of terms whose forms
+are proportional within a kind (inertia, centripetal, Coriolis, gravity, friction),
+``"all"`` across kinds as well (the smallest exact basis), and ``"none"`` keeps every
+monomial. Forms that are identically zero are dropped in all of them.
+``structural=True`` (default) treats the parameters that are exactly zero in the arm's
+description (products of inertia, off-plane centres of mass) as zero, the way Table 1
+does; ``structural=False`` keeps all 10 per link.
 
 :func:`symbolic_basis` returns a :class:`SymbolicBasis` (the basis protocol of
 :class:`felnn.BasisInverseDynamics`), evaluated by a generated module that is cached on
@@ -52,7 +58,10 @@ KINDS = ("inertia", "centripetal", "coriolis", "gravity", "friction", "mixed")
 LINK_PARAMETERS = ("m", "hx", "hy", "hz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")
 MOTOR_PARAMETERS = ("A", "B", "Fc")
 
-_GENERATOR_VERSION = 3
+_GENERATOR_VERSION = 4
+# The cache key covers the generator's own source too, so that an edited generator
+# never serves a module written by an older one.
+_GENERATOR_SOURCE = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
 
 
 def _rational(x: float) -> Fraction:
@@ -94,10 +103,15 @@ class Derivation:
         parameters: Parameter names, e.g. ``"m2"``, ``"Izz1"``, ``"A3"``.
         subsystems: Per joint, a list of subsystems, each a dict with ``kind``,
             ``terms`` (list of (exponents, ratio) with exponents over the atoms
-            c_1..c_n, s_1..s_n, qd_1..qd_n, qdd_1..qdd_n, sig_1..sig_n and ratio a string
-            fraction) and ``weight`` (parameter name -> string fraction).
+            cos and sin of each of ``angles``, each of ``rates``, qdd_1..qdd_n,
+            sig_1..sig_n, and ratio a string fraction) and ``weight`` (parameter name
+            -> string fraction).
         raw_terms: Per joint, the distinct nonzero (monomial, kind) terms before merging.
         seconds: Wall time of the derivation.
+        angles: Per trig angle, the joints whose angles sum to it (the first n are the
+            atoms of the derivation; later ones are relative angles of ``"compact"``).
+        rates: Per rate atom, the joints whose velocities sum to it (the first n are
+            the joints; later ones are absolute rates of parallel runs, ``"compact"``).
     """
 
     n: int
@@ -105,6 +119,8 @@ class Derivation:
     subsystems: tuple[tuple[dict, ...], ...]
     raw_terms: tuple[int, ...]
     seconds: float
+    angles: tuple[tuple[int, ...], ...]
+    rates: tuple[tuple[int, ...], ...]
 
 
 def _rotation(axis, c, s, one, zero):
@@ -119,23 +135,78 @@ def _rotation(axis, c, s, one, zero):
     return [[c, -z * s, zero], [z * s, c, zero], [zero, zero, one]]
 
 
-_MERGES = ("kind", "all", "none")
+_MERGES = ("compact", "kind", "all", "none")
+_ELIMINATE = ("sin", "cos")
 
 
-def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "kind") -> Derivation:
-    """The symbolic Newton-Euler derivation for ``chain`` (see the module docstring).
-
-    ``merge``: ``"kind"`` merges proportional terms within a kind (the paper's
-    taxonomy), ``"all"`` across kinds too (the smallest basis), ``"none"`` keeps every
-    distinct monomial as its own subsystem (the largest).
-    """
+def _form(merge: str, angle_sums: bool | None, eliminate: str | None) -> tuple[str, bool, str]:
+    """Validate the form options and fill in the defaults that depend on ``merge``."""
     if merge not in _MERGES:
         raise ValueError(f"merge must be one of {_MERGES}, got {merge!r}")
+    if eliminate is not None and eliminate not in _ELIMINATE:
+        raise ValueError(f"eliminate must be one of {_ELIMINATE} or None, got {eliminate!r}")
+    if angle_sums is not None and not isinstance(angle_sums, bool):
+        raise ValueError(f"angle_sums must be True, False or None, got {angle_sums!r}")
+    compact = merge == "compact"
+    return (
+        merge,
+        compact if angle_sums is None else angle_sums,
+        ("cos" if compact else "sin") if eliminate is None else eliminate,
+    )
+
+
+def _angle_groups(chain, angle_sums: bool) -> tuple[tuple[int, ...], ...]:
+    """Joints summed into each trig atom's angle: (i,) alone, or a run of parallel axes."""
+    groups = []
+    for i in range(chain.dof):
+        same = i > 0 and tuple(chain.axes[i]) == tuple(chain.axes[i - 1])
+        groups.append((*groups[-1], i) if angle_sums and same else (i,))
+    return tuple(groups)
+
+
+def derive(
+    chain,
+    gravity: float = 9.81,
+    structural: bool = True,
+    merge: str = "compact",
+    angle_sums: bool | None = None,
+    eliminate: str | None = None,
+) -> Derivation:
+    """The symbolic Newton-Euler derivation for ``chain`` (see the module docstring).
+
+    Args:
+        chain: The arm (:class:`felnn.plant.chain.Chain`).
+        gravity: Gravitational acceleration along -z (m/s^2).
+        structural: Treat parameters that are exactly zero in ``chain`` as zero.
+        merge: Which terms become one subsystem.
+
+            - ``"compact"``: only what a trig or rate identity makes one term,
+              C_i C_j + S_i S_j = cos(phi_i - phi_j), S_i C_j - C_i S_j =
+              sin(phi_i - phi_j), and (qd_2 + qd_3)^2 from its three monomials; every
+              other monomial is its own subsystem. This is the form of Table 1 and of
+              the paper's REDUCE output; on the 3-DOF PUMA it gives Table 1's 43
+              functions exactly.
+            - ``"kind"``: every set of terms with proportional weights within one kind
+              (the smallest basis that keeps the paper's taxonomy).
+            - ``"all"``: proportional terms across kinds too (the smallest basis).
+            - ``"none"``: every distinct monomial (the largest).
+        angle_sums: Write the trig atoms of a run of parallel joints in absolute
+            angles, cos(q2 + q3) instead of cos q3 (Table 1's C23). The relative rotation
+            of joint i is then cos q_i = C_i C_(i-1) + S_i S_(i-1). The atoms stay
+            independent (q -> absolute angles is invertible), so the reduction stays
+            canonical and the derivation exact. Default: True for ``"compact"``.
+        eliminate: Which square the reduction removes: ``"sin"`` (s^2 = 1 - c^2) or
+            ``"cos"`` (c^2 = 1 - s^2, Table 1's S2^2 and S2 C2). Default: ``"cos"`` for
+            ``"compact"``, ``"sin"`` otherwise. It changes the monomials, not the span
+            of the merged bases.
+    """
+    merge, angle_sums, eliminate = _form(merge, angle_sums, eliminate)
     from sympy import QQ
     from sympy.polys.rings import ring
 
     t0 = time.perf_counter()
     n = chain.dof
+    angles = _angle_groups(chain, angle_sums)
     lumped = lumped_parameters(chain)
     params = []
     for i in range(n):
@@ -150,22 +221,22 @@ def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "
     pg = dict(zip(params, gens[5 * n :], strict=True))
     zero, one = R.zero, R.one
     n_atoms = 5 * n
-    s_index = [n + i for i in range(n)]
+    squared, other = (range(n), range(n, 2 * n)) if eliminate == "cos" else (range(n, 2 * n), range(n))
+    pairs = list(zip(squared, other, strict=True))
 
     def reduce(p):
-        # s_i^2 -> 1 - c_i^2 until no s exponent is 2 or more.
-        if not any(m[k] >= 2 for m in p for k in s_index):
+        if not any(m[k] >= 2 for m in p for k in squared):
             return p
         out = {}
         stack = list(p.items())
         while stack:
             m, cf = stack.pop()
-            for i, k in enumerate(s_index):
+            for k, o in pairs:
                 if m[k] >= 2:
                     m1 = list(m)
                     m1[k] -= 2
                     stack.append((tuple(m1), cf))
-                    m1[i] += 2  # c_i is atom i
+                    m1[o] += 2
                     stack.append((tuple(m1), -cf))
                     break
             else:
@@ -197,7 +268,13 @@ def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "
     def par(name, i):
         return pg.get(f"{name}{i + 1}", zero)
 
-    rots = [_rotation(chain.axes[i], c[i], s[i], one, zero) for i in range(n)]
+    rots = []
+    for i in range(n):
+        if len(angles[i]) > 1:  # relative angle from the two absolute ones
+            cr, sr = reduce(c[i] * c[i - 1] + s[i] * s[i - 1]), reduce(s[i] * c[i - 1] - c[i] * s[i - 1])
+        else:
+            cr, sr = c[i], s[i]
+        rots.append(_rotation(chain.axes[i], cr, sr, one, zero))
     axes = [const(chain.axes[i]) for i in range(n)]
     origins = [const(chain.origins[i]) for i in range(n)]
     g = _rational(gravity)
@@ -241,6 +318,16 @@ def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "
         torques[i] = reduce(tau)
         f_next, n_next = f_i, n_i
 
+    # Every monomial is written over the layout [cos T][sin T][rates R][qdd n][sig n]:
+    # T trig angles (the atoms' angles, then relative angles that "compact" may use),
+    # R rates (each joint's, then the absolute rates of parallel runs).
+    runs = _parallel_pairs(angles)
+    trig = list(angles) + sorted({rel for *_, rel in runs} - set(angles))
+    rates = [(i,) for i in range(n)] + sorted({a for a in angles if len(a) > 1})
+    T, Rn = len(trig), len(rates)
+    widen = [*range(n), *range(T, T + n), *range(2 * T, 2 * T + n), *range(2 * T + Rn, 2 * T + Rn + 2 * n)]
+    width = 2 * T + Rn + 2 * n
+
     subsystems, raw = [], []
     for i in range(n):
         forms: dict[tuple, dict[str, Fraction]] = {}
@@ -250,16 +337,23 @@ def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "
             frac = Fraction(int(cf.numerator), int(cf.denominator))
             forms.setdefault(state, {})[params[k]] = frac
         raw.append(len(forms))
-        groups: dict[tuple, dict] = {}
+        terms = {}
         for state, form in sorted(forms.items()):
             form = {k: v for k, v in form.items() if v}
-            if not form:
-                continue
-            kind = _kind(state, n)
+            if form:
+                wide = [0] * width
+                for a, e in zip(widen, state, strict=True):
+                    wide[a] = e
+                terms[tuple(wide)] = (_kind(state, n), form)
+        if merge == "compact":
+            terms = _compact(terms, runs, trig, rates, n)
+        groups: dict[tuple, dict] = {}
+        for state, (kind, form) in sorted(terms.items()):
             lead = min(form)
-            ratio = form[lead]
+            # A compact subsystem is one monomial, signed so its weight leads with +.
+            ratio = form[lead] if merge != "compact" else Fraction(1 if form[lead] > 0 else -1)
             normalized = tuple(sorted((k, v / ratio) for k, v in form.items()))
-            key = {"kind": (kind, normalized), "all": normalized, "none": state}[merge]
+            key = {"kind": (kind, normalized), "all": normalized, "none": state, "compact": state}[merge]
             grp = groups.setdefault(key, {"kind": kind, "terms": [], "weight": {k: v / ratio for k, v in form.items()}})
             if grp["kind"] != kind:
                 grp["kind"] = "mixed"
@@ -275,7 +369,100 @@ def derive(chain, gravity: float = 9.81, structural: bool = True, merge: str = "
                 for g in ordered
             )
         )
-    return Derivation(n, tuple(params), tuple(subsystems), tuple(raw), time.perf_counter() - t0)
+    # Drop the relative angles and run rates that no subsystem uses.
+    used = [any(e[a] for subs in subsystems for sub in subs for e, _ in sub["terms"]) for a in range(width)]
+    keep_trig = [t for t in range(T) if t < n or used[t] or used[T + t]]
+    keep_rate = [r for r in range(Rn) if r < n or used[2 * T + r]]
+    columns = keep_trig + [T + t for t in keep_trig] + [2 * T + r for r in keep_rate] + list(range(2 * T + Rn, width))
+    subsystems = tuple(
+        tuple({**sub, "terms": [([e[a] for a in columns], r) for e, r in sub["terms"]]} for sub in subs)
+        for subs in subsystems
+    )
+    return Derivation(
+        n, tuple(params), subsystems, tuple(raw), time.perf_counter() - t0,
+        tuple(trig[t] for t in keep_trig), tuple(rates[r] for r in keep_rate),
+    )  # fmt: skip
+
+
+def _parallel_pairs(angles) -> list[tuple[int, int, tuple[int, ...]]]:
+    """(i, j, rel) for trig atoms i, j of one run of parallel joints, the angle of j a
+    prefix of the angle of i: phi_i - phi_j is the sum of the joint angles ``rel``."""
+    return [
+        (i, j, angles[i][len(angles[j]) :])
+        for i in range(len(angles))
+        for j in range(i)
+        if len(angles[i]) > len(angles[j]) and angles[i][: len(angles[j])] == angles[j]
+    ]
+
+
+def _compact(terms: dict, runs, trig, rates, n: int) -> dict:
+    """Merge only what a trig or rate identity makes one term, as REDUCE's output and
+    Table 1 do: C_i C_j + S_i S_j = cos(phi_i - phi_j), S_i C_j - C_i S_j =
+    sin(phi_i - phi_j) (equal forms), and sum over the joints x, y of one run of
+    m_xy qd_x qd_y = (qd of the run)^2 (forms in the ratios 1 : 2 : 1)."""
+    T, Rn = len(trig), len(rates)
+    out: dict[tuple, tuple[str, dict]] = {}
+    used: set[tuple] = set()
+
+    def shifted(e, minus, plus):
+        e = list(e)
+        for a in minus:
+            e[a] -= 1
+        for a in plus:
+            e[a] += 1
+        return tuple(e)
+
+    def add(e, kind, form):
+        old = out.get(e, (kind, {}))[1]
+        total = {k: old.get(k, 0) + form.get(k, 0) for k in {*old, *form}}
+        out[e] = (kind, {k: v for k, v in total.items() if v})
+
+    for e, (kind, form) in sorted(terms.items()):
+        if e in used:
+            continue
+        for i, j, rel in runs:
+            r = trig.index(rel)
+            ci, cj, si, sj = i, j, T + i, T + j
+            negated = {k: -v for k, v in form.items()}
+            candidates = (
+                ((ci, cj), (si, sj), form, r),  # C_i C_j + S_i S_j
+                ((si, cj), (ci, sj), negated, T + r),  # S_i C_j - C_i S_j
+            )
+            for (a, b), (pa, pb), partner_form, atom in candidates:
+                if e[a] and e[b]:
+                    p = shifted(e, (a, b), (pa, pb))
+                    if p in terms and p not in used and terms[p][1] == partner_form:
+                        used.update((e, p))
+                        add(shifted(e, (a, b), (atom,)), kind, form)
+                        break
+            if e in used:
+                break
+    rest = {e: v for e, v in terms.items() if e not in used}
+    done: set[tuple] = set()
+    for g in sorted(range(n, Rn), key=lambda r: -len(rates[r])):  # longest runs first
+        joints = rates[g]
+        dx = [2 * T + x for x in joints]
+        for e in sorted(rest):
+            if e in done or sum(e[2 * T : 2 * T + n]) != 2 or sum(e[a] for a in dx) != 2:
+                continue
+            base = list(e)
+            for a in dx:
+                base[a] = 0
+            square = {}
+            for u, x in enumerate(dx):
+                for y in dx[u:]:
+                    square[shifted(base, (), (x, y))] = Fraction(1 if x == y else 2)
+            first = next(iter(square))
+            if not all(m in rest and m not in done for m in square):
+                continue
+            f0 = {k: v / square[first] for k, v in rest[first][1].items()}
+            if all(rest[m][1] == {k: v * mult for k, v in f0.items()} for m, mult in square.items()):
+                done.update(square)
+                add(shifted(base, (), (2 * T + g, 2 * T + g)), "centripetal", f0)
+    for e, (kind, form) in rest.items():
+        if e not in done:
+            add(e, kind, form)
+    return {e: v for e, v in out.items() if v[1]}
 
 
 def _kind(state: tuple, n: int) -> str:
@@ -297,12 +484,16 @@ _TEMPLATE = '''"""Generated by felnn.symbolic (version {version}); do not edit. 
 import torch
 
 N = {n}
+# Trig atom i is cos / sin of the sum of the joint angles ANGLES[i]; rate atom i the sum
+# of the joint velocities RATES[i].
+ANGLES = {angles}
+RATES = {rates}
 SIZES = {sizes}
 KINDS = {kinds}
 NAMES = {names}
 WEIGHTS = {weights}
 # Monomials as a tree: monomial k (k >= 1) = monomial PARENT[k] * atom ATOM[k]; 0 is 1.
-# Atoms: 0 = one, then cos q, sin q, qd, qdd, sig(qd), n of each. LEVELS[d] monomials
+# Atoms: 0 = one, then cos and sin of ANGLES, RATES, qdd, sig(qd). LEVELS[d] monomials
 # have d factors, so each level is one gather and one product over the level before.
 PARENT = {parent}
 ATOM = {atom}
@@ -320,17 +511,31 @@ def tables(device=None, dtype=torch.float64):
     mono = torch.tensor([t[3] for t in TERMS], device=device)
     parent = torch.tensor(PARENT, device=device)
     atom = torch.tensor(ATOM, device=device)
-    return column, ratio, mono, parent, atom
+    angles = _sums(ANGLES, dtype, device)
+    rates = _sums(RATES, dtype, device)
+    return column, ratio, mono, parent, atom, angles, rates
+
+
+def _sums(groups, dtype, device):
+    """0/1 matrix that sums joint values into the atoms' arguments; None if identity."""
+    if [list(g) for g in groups] == [[i] for i in range(N)]:
+        return None
+    out = torch.zeros(len(groups), N, dtype=dtype, device=device)
+    for r, g in enumerate(groups):
+        out[r, list(g)] = 1.0
+    return out
 
 
 def features(q, qd, qdd, sign_width, tabs):
     """Subsystem outputs, one (..., SIZES[j]) tensor per joint."""
-    column, ratio, mono, parent, atom = tabs
+    column, ratio, mono, parent, atom, angles, rates = tabs
     batch = q.shape[:-1]
     q, qd, qdd = (x.reshape(-1, N).T for x in (q, qd, qdd))
+    phi = q if angles is None else angles @ q
+    rate = qd if rates is None else rates @ qd
     # Monomials along dim 0, states along dim 1: every gather copies whole rows.
     atoms = torch.cat(
-        [torch.ones_like(q[:1]), torch.cos(q), torch.sin(q), qd, qdd, torch.tanh(qd / sign_width)], dim=0
+        [torch.ones_like(q[:1]), torch.cos(phi), torch.sin(phi), rate, qdd, torch.tanh(qd / sign_width)], dim=0
     )
     m = torch.empty(len(PARENT), q.shape[1], dtype=q.dtype, device=q.device)
     m[0] = 1.0
@@ -345,12 +550,16 @@ def features(q, qd, qdd, sign_width, tabs):
 '''
 
 
-def _atom_names(n: int) -> list[str]:
-    return [f"{k}{i + 1}" for k in ("C", "S", "d", "dd", "sig") for i in range(n)]
+def _atom_names(derivation: Derivation) -> list[str]:
+    def joints(a):
+        return "".join(str(j + 1) for j in a)
+
+    trig = [f"{k}{joints(a)}" for k in ("C", "S") for a in derivation.angles]
+    rate = [f"d{joints(a)}" if len(a) == 1 else f"({'+'.join(f'd{j + 1}' for j in a)})" for a in derivation.rates]
+    return trig + rate + [f"{k}{i + 1}" for k in ("dd", "sig") for i in range(derivation.n)]
 
 
-def _monomial_name(exps, n) -> str:
-    names = _atom_names(n)
+def _monomial_name(exps, names: list[str]) -> str:
     parts = []
     for k, e in enumerate(exps):
         if e:
@@ -361,6 +570,7 @@ def _monomial_name(exps, n) -> str:
 def _render(derivation: Derivation, key: str) -> str:
     n = derivation.n
     rows, names, kinds, weights = [], [], [], []
+    atom_names = _atom_names(derivation)
     for j, subs in enumerate(derivation.subsystems):
         names.append([])
         kinds.append([])
@@ -371,7 +581,7 @@ def _render(derivation: Derivation, key: str) -> str:
                 factors = tuple(1 + a for a, e in enumerate(exps) for _ in range(e))
                 rows.append((j, k, float(Fraction(ratio)), factors))
                 r = Fraction(ratio)
-                text.append(("" if r == 1 else f"{r}*") + _monomial_name(exps, n))
+                text.append(("" if r == 1 else f"{r}*") + _monomial_name(exps, atom_names))
             names[j].append(" + ".join(text))
             kinds[j].append(sub["kind"])
             weights[j].append(sub["weight"])
@@ -388,7 +598,8 @@ def _render(derivation: Derivation, key: str) -> str:
     terms = [[j, k, r, index[f]] for j, k, r, f in rows]
     sizes = tuple(len(s) for s in derivation.subsystems)
     return _TEMPLATE.format(
-        version=_GENERATOR_VERSION, key=key, n=n, sizes=sizes, kinds=json.dumps(kinds), names=json.dumps(names),
+        version=_GENERATOR_VERSION, key=key, n=n, angles=[list(a) for a in derivation.angles],
+        rates=[list(a) for a in derivation.rates], sizes=sizes, kinds=json.dumps(kinds), names=json.dumps(names),
         weights=json.dumps(weights), parent=parent, atom=atom, levels=levels, terms=json.dumps(terms),
     )  # fmt: skip
 
@@ -398,11 +609,11 @@ def _cache_dir() -> Path:
     return Path(root) if root else Path(tempfile.gettempdir()) / "felnn_cache"
 
 
-def _description_key(chain, gravity: float, structural: bool, merge: str) -> str:
+def _description_key(chain, gravity: float, structural: bool, form: tuple[str, bool, str]) -> str:
     text = json.dumps(
-        {"origins": chain.origins, "axes": chain.axes, "structural": structural, "gravity": gravity, "merge": merge,
+        {"origins": chain.origins, "axes": chain.axes, "structural": structural, "gravity": gravity, "form": form,
          "zeros": [[k for k, v in p.items() if v == 0.0] for p in lumped_parameters(chain)] if structural else None,
-         "version": _GENERATOR_VERSION},
+         "version": _GENERATOR_VERSION, "source": _GENERATOR_SOURCE},
         sort_keys=True,
     )  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -414,7 +625,8 @@ class SymbolicBasis:
     Attributes:
         sizes: Subsystems per joint.
         names: Readable formula of each subsystem, per joint (C2 = cos q2, S2 = sin q2,
-            d2 = qd2, dd2 = qdd2, sig2 = tanh(qd2 / sign_width)).
+            C23 = cos(q2 + q3) with ``angle_sums``, d2 = qd2, dd2 = qdd2,
+            sig2 = tanh(qd2 / sign_width)).
         kinds: The kind of each subsystem, per joint (:data:`KINDS`).
         weight_forms: The weight of each subsystem as a linear form in the physical
             parameters (name -> coefficient), before division by the motor gain.
@@ -491,7 +703,9 @@ def symbolic_basis(
     *,
     gravity: float = 9.81,
     structural: bool = True,
-    merge: str = "kind",
+    merge: str = "compact",
+    angle_sums: bool | None = None,
+    eliminate: str | None = None,
     sign_width: float = 0.05,
     cache_dir: str | Path | None = None,
     regenerate: bool = False,
@@ -503,7 +717,12 @@ def symbolic_basis(
             link frames parallel to the world at q = 0).
         gravity: Gravitational acceleration along -z (m/s^2).
         structural: Treat parameters that are exactly zero in ``chain`` as zero.
-        merge: ``"kind"``, ``"all"`` or ``"none"`` (see :func:`derive`).
+        merge: ``"compact"`` (the paper's form; Table 1 on the 3-DOF PUMA), ``"kind"``,
+            ``"all"`` or ``"none"`` (see :func:`derive`).
+        angle_sums: Trig atoms of parallel joints in absolute angles, C23 = cos(q2 + q3)
+            (default: True for ``"compact"``; see :func:`derive`).
+        eliminate: ``"sin"`` or ``"cos"``, the square the trig reduction removes
+            (default: ``"cos"`` for ``"compact"``, else ``"sin"``; see :func:`derive`).
         sign_width: Width of the smooth Coulomb sign (rad/s).
         cache_dir: Where generated modules live; default ``$FELNN_CACHE`` or the
             system temp folder.
@@ -511,14 +730,13 @@ def symbolic_basis(
     """
     if not sign_width > 0:
         raise ValueError(f"sign_width must be positive, got {sign_width!r}")
-    if merge not in _MERGES:
-        raise ValueError(f"merge must be one of {_MERGES}, got {merge!r}")
-    key = _description_key(chain, gravity, structural, merge)
+    form = _form(merge, angle_sums, eliminate)
+    key = _description_key(chain, gravity, structural, form)
     folder = Path(cache_dir) if cache_dir is not None else _cache_dir()
     path = folder / f"basis_{chain.dof}dof_{key}.py"
     seconds = 0.0
     if regenerate or not path.exists():
-        derivation = derive(chain, gravity, structural, merge)
+        derivation = derive(chain, gravity, structural, *form)
         seconds = derivation.seconds
         folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")

@@ -10,6 +10,7 @@ from conftest import PHYSICS_RTOL
 
 from felnn import BasisInverseDynamics, Puma260Params, PumaPlant, table1_features
 from felnn.plant.chain import puma260_chain
+from felnn.plant.table1_weights import table1_true_weights
 from felnn.symbolic import KINDS, derive, lumped_parameters, symbolic_basis
 
 
@@ -85,69 +86,109 @@ def test_basis_times_true_weights_is_rne_and_pybullet(dof, payload):
     plant = PumaPlant(dof=dof)
     if payload:
         plant.attach_payload(payload)
-    basis = plant.basis() if dof == 6 else symbolic_basis(puma260_chain(plant.params, dof=3))
-    weights = basis.true_weights(plant._chain, plant.params.motors_for(dof))
+    chain, motors, p = plant._chain, plant.params.motors_for(dof), plant.params
     q, qd, qdd = _states(dof, 40, seed=dof)
-    feats = basis(q, qd, qdd)
-    v = torch.stack([f @ w for f, w in zip(feats, weights)], -1).numpy()
     ref = np.stack([
-        _numpy_rne(plant._chain, plant.params.motors_for(dof), plant.params.coulomb_width, plant.params.gravity,
-                   a.numpy(), b.numpy(), c.numpy())
+        _numpy_rne(chain, motors, p.coulomb_width, p.gravity, a.numpy(), b.numpy(), c.numpy())
         for a, b, c in zip(q, qd, qdd)
     ])  # fmt: skip
     bullet = np.stack([_bullet_volts(plant, a, b, c) for a, b, c in zip(q, qd, qdd)])
     scale = np.abs(ref).max(0)
-    assert (np.abs(v - ref).max(0) / scale).max() < PHYSICS_RTOL
     assert (np.abs(bullet - ref).max(0) / scale).max() < PHYSICS_RTOL
-    if dof == 6:  # the plant's own true_weights are these
-        assert all(torch.equal(a, b) for a, b in zip(plant.true_weights(), weights))
+    # The plant's own pairing (Table 1 and its hand-derived weights for 3 DOF), and
+    # every form of the generator with its weights; the basis is derived from the
+    # nominal arm, so the payload tests that only the weights carry it.
+    nominal = puma260_chain(p, dof=dof)
+    candidates = {"plant": (plant.basis(), plant.true_weights())}
+    for merge in ("compact", "kind", "all", "none"):
+        basis = symbolic_basis(nominal, merge=merge, gravity=p.gravity, sign_width=p.coulomb_width)
+        candidates[merge] = (basis, basis.true_weights(chain, motors))
+    for name, (basis, weights) in candidates.items():
+        v = torch.stack([f @ w for f, w in zip(basis(q, qd, qdd), weights)], -1).numpy()
+        assert (np.abs(v - ref).max(0) / scale).max() < PHYSICS_RTOL, name
     plant.close()
 
 
-def test_three_dof_basis_against_table1():
-    """The generator and the hand-written Table 1 describe the same arm: the smallest
-    generated basis lies in Table 1's span, Table 1's in the monomial basis, and the
-    torques with true weights agree."""
-    chain = puma260_chain(Puma260Params())
-    plant = PumaPlant()
-    q, qd, qdd = _states(3, 3000, seed=1)
-    table = table1_features(q, qd, qdd)
+def _signed_matches(table, generated):
+    """For each column of ``table``, the one column of ``generated`` equal to it up to
+    sign, as (index, sign); fails unless that is a bijection."""
+    matches = []
+    for k in range(table.shape[1]):
+        t = table[:, k]
+        found = [
+            (g, sign)
+            for g in range(generated.shape[1])
+            for sign in (1.0, -1.0)
+            if ((generated[:, g] - sign * t).norm() / t.norm()).item() < 1e-12
+        ]
+        assert len(found) == 1, (k, found)
+        matches.append(found[0])
+    assert sorted(g for g, _ in matches) == list(range(generated.shape[1]))
+    return matches
 
-    def residual(a, b):  # how far the columns of a are from the span of b
-        sol = torch.linalg.lstsq(b, a).solution
-        return ((b @ sol - a).norm(dim=0) / a.norm(dim=0)).max().item()
 
-    smallest, monomials = (
-        symbolic_basis(chain, merge="all")(q, qd, qdd),
-        symbolic_basis(chain, merge="none")(q, qd, qdd),
-    )
+@pytest.mark.parametrize(
+    "params, payload",
+    [
+        (Puma260Params(), 0.0),
+        (Puma260Params(), 0.315),
+        (Puma260Params(upper_arm=0.25, shoulder_offset=0.09, hand_mass=0.8), 0.0),
+    ],
+    ids=["nominal", "payload", "other-arm"],
+)
+def test_compact_three_dof_basis_is_table1(params, payload):
+    """Run on the 3-DOF PUMA, the generator's compact form is Table 1: each of the 43
+    hand-written functions is one generated function (up to sign), so the spans are
+    equal, and the generated true weights are the hand-derived Table-1 weights."""
+    chain = puma260_chain(params, payload=payload)
+    q, qd, qdd = _states(3, 2000, seed=1)
+    table = table1_features(q, qd, qdd, params.coulomb_width)
+    basis = symbolic_basis(puma260_chain(params), gravity=params.gravity, sign_width=params.coulomb_width)
+    assert basis.sizes == (17, 16, 10)
+    generated = basis(q, qd, qdd)
+    w_gen = basis.true_weights(chain, params.motors)
+    w_table = table1_true_weights(params, chain)
     for j in range(3):
-        assert residual(smallest[j], table[j]) < 1e-9
-        assert residual(table[j], monomials[j]) < 1e-9
-    gen = symbolic_basis(chain)
-    w_gen = gen.true_weights(chain, plant.params.motors)
-    w_t1 = plant.true_weights()
-    v_gen = torch.stack([f @ w for f, w in zip(gen(q, qd, qdd), w_gen)], -1)
-    v_t1 = torch.stack([f @ w for f, w in zip(table, w_t1)], -1)
-    assert ((v_gen - v_t1).abs().max(0).values / v_t1.abs().max(0).values).max() < PHYSICS_RTOL
-    plant.close()
+        matches = _signed_matches(table[j], generated[j])
+        expected = torch.tensor([sign * w_gen[j][g] for g, sign in matches], dtype=torch.float64)
+        torch.testing.assert_close(w_table[j], expected, rtol=PHYSICS_RTOL, atol=0.0)
+    # The merged forms are smaller exact bases: the smallest lies inside Table 1's span.
+    smallest = symbolic_basis(puma260_chain(params), merge="all")(q, qd, qdd)
+    for j in range(3):
+        sol = torch.linalg.lstsq(table[j], smallest[j]).solution
+        assert ((table[j] @ sol - smallest[j]).norm(dim=0) / smallest[j].norm(dim=0)).max() < 1e-9
 
 
-def test_counts_kinds_and_zero_terms():
+@pytest.mark.parametrize("merge", ["compact", "kind"])
+def test_counts_kinds_and_zero_terms(merge):
     chain = puma260_chain(Puma260Params(), dof=6)
-    basis = symbolic_basis(chain)
+    basis = symbolic_basis(chain, merge=merge)
     counts = basis.counts()
     assert counts["total"] == sum(counts["per_joint"]) == sum(counts["per_kind"].values())
     assert counts["per_kind"]["mixed"] == 0 and counts["per_kind"]["friction"] == 12
     assert set(k for row in basis.kinds for k in row) <= set(KINDS)
     # Every subsystem's weight is a nonzero linear form; none is identically zero.
     assert all(form for row in basis.weight_forms for form in row)
-    generic = symbolic_basis(chain, structural=False)
+    generic = symbolic_basis(chain, merge=merge, structural=False)
     assert generic.counts()["total"] > counts["total"]
-    raw = derive(chain, merge="none")
+    # Each form merges some of the monomials and nothing more: fewer subsystems than
+    # the monomials of its own trig form, and "kind" fewer than "compact".
+    raw = derive(chain, merge="none", angle_sums=merge == "compact", eliminate="cos" if merge == "compact" else "sin")
     assert sum(len(s) for s in raw.subsystems) > counts["total"]
+    if merge == "kind":
+        assert counts["total"] < symbolic_basis(chain).counts()["total"]
     # The last joint only feels its own link: no term of joint 6 involves q1.
     assert all("C1" not in name and "S1" not in name for name in basis.names[5])
+
+
+def test_compact_form_writes_angle_sums_and_group_rates():
+    names = symbolic_basis(puma260_chain(Puma260Params())).names
+    assert "-1*S23*(d2+d3)^2" in names[0] and "S2*S23*dd1" in names[0]
+    assert "C3*dd2" in names[1] and "-1*S3*d2*d3" in names[1] and "C3" not in " ".join(names[0])
+    # Without angle sums nothing has an identity to merge: compact is the monomials.
+    chain = puma260_chain(Puma260Params(), dof=6)
+    plain = symbolic_basis(chain, angle_sums=False, eliminate="sin")
+    assert plain.sizes == symbolic_basis(chain, merge="none").sizes
 
 
 def test_generated_module_is_cached_and_regenerated_on_change(tmp_path):
@@ -158,6 +199,8 @@ def test_generated_module_is_cached_and_regenerated_on_change(tmp_path):
     longer = symbolic_basis(puma260_chain(params.replace(upper_arm=0.25)), cache_dir=tmp_path)
     assert longer.path != first.path and longer.seconds > 0.0
     assert len(list(tmp_path.glob("*.py"))) == 2
+    other_form = symbolic_basis(puma260_chain(params), merge="kind", cache_dir=tmp_path)
+    assert other_form.path != first.path and other_form.sizes != first.sizes
 
 
 def test_symbolic_basis_as_a_torch_layer():
@@ -174,6 +217,58 @@ def test_symbolic_basis_as_a_torch_layer():
     plant.close()
 
 
+@pytest.mark.parametrize("merge", ["compact", "kind", "all"])
+def test_every_form_is_exact_on_an_arm_with_three_parallel_joints(merge):
+    """Not the PUMA: a base joint, then three parallel pitch joints (a planar 3R arm on
+    a turntable), bodies off every axis. The compact form's identities now span a run
+    of three angles and rates (C234, (d2+d3+d4)^2); it must stay exact."""
+    from felnn.plant.chain import Body, Chain
+
+    bodies = tuple(
+        (Body(f"link{i}", 1.0 + 0.3 * i, (0.0, 0.02 * (i - 1), 0.1 + 0.05 * i), (0.01, 0.012 + 0.001 * i, 0.008)),)
+        for i in range(4)
+    )
+    chain = Chain(
+        origins=((0.0, 0.0, 0.0), (0.0, 0.05, 0.3), (0.0, 0.0, 0.25), (0.0, -0.03, 0.2)),
+        axes=((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0)),
+        bodies=bodies,
+    )
+    motors = Puma260Params().motors_for(6)[:4]
+    basis = symbolic_basis(chain, merge=merge)
+    weights = basis.true_weights(chain, motors)
+    q, qd, qdd = _states(4, 30, seed=7)
+    v = torch.stack([f @ w for f, w in zip(basis(q, qd, qdd), weights)], -1).numpy()
+    ref = np.stack([
+        _numpy_rne(chain, motors, basis.sign_width, 9.81, a.numpy(), b.numpy(), c.numpy())
+        for a, b, c in zip(q, qd, qdd)
+    ])  # fmt: skip
+    assert (np.abs(v - ref).max(0) / np.abs(ref).max(0)).max() < PHYSICS_RTOL
+    if merge == "compact":
+        text = " ".join(n for row in basis.names for n in row)
+        assert "C234" in text or "S234" in text
+        assert "(d2+d3+d4)^2" in text
+
+
+@pytest.mark.parametrize("merge", ["compact", "kind"])
+def test_generated_basis_follows_the_input_device(merge):
+    """No tensor in the generated code is pinned to the CPU: on the meta device (shapes
+    only, no data), every output lands on the input's device and dtype. This is the
+    check that runs without a GPU; the benchmark's --device cuda runs the real one."""
+    basis = symbolic_basis(puma260_chain(Puma260Params(), dof=6), merge=merge)
+    for dtype in (torch.float32, torch.float64):
+        q = torch.empty(3000, 6, device="meta", dtype=dtype)  # over one chunk
+        out = basis(q, q, q)
+        assert [tuple(f.shape) for f in out] == [(3000, s) for s in basis.sizes]
+        assert all(f.device.type == "meta" and f.dtype == dtype for f in out)
+    # The benchmark's other torch paths: the batched Newton-Euler and the model layer.
+    from felnn.plant.rne import rne
+
+    q = torch.empty(10, 6, device="meta", dtype=torch.float64)
+    assert rne(puma260_chain(Puma260Params(), dof=6), q, q, q, 9.81).device.type == "meta"
+    model = BasisInverseDynamics(basis).to("meta")
+    assert model(q, q, q).shape == (10, 6) and model(q, q, q).device.type == "meta"
+
+
 def test_generator_rejects_what_it_cannot_do():
     from felnn.plant.chain import Chain
 
@@ -184,6 +279,10 @@ def test_generator_rejects_what_it_cannot_do():
         derive(skew)
     with pytest.raises(ValueError, match="merge must be one of"):
         derive(puma260_chain(Puma260Params()), merge="some")
+    with pytest.raises(ValueError, match="eliminate must be one of.*'tan'"):
+        symbolic_basis(puma260_chain(Puma260Params()), eliminate="tan")
+    with pytest.raises(ValueError, match="angle_sums must be.*'yes'"):
+        derive(puma260_chain(Puma260Params()), angle_sums="yes")
 
 
 def test_lumped_parameters_match_the_bodies():
@@ -228,6 +327,26 @@ def test_sixdof_notebook_executes_on_small_sizes():
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs)
     assert "relative residual per joint" in text
+
+
+@pytest.mark.parametrize("basis", ["merged", "compact"])
+def test_sixdof_fel_script_smoke(tmp_path, basis):
+    """experiments/sixdof_fel.py on 2 repetitions: NLMS learns on either basis, and a
+    rule that diverges (tau = 0.01 s) is reported as stopped, not a crash."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "sixdof_fel.py"
+    args = ["--repetitions", "2", "--rules", "nlms,normalized", "--rule-tau", "0.01", "--basis", basis]
+    subprocess.run([sys.executable, str(script), *args, "--out", str(tmp_path)], check=True, capture_output=True)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["basis"] == basis and res["counts"]["total"] == (160 if basis == "merged" else 915)
+    nlms, diverged = res["rules"]["nlms"], res["rules"]["normalized"]
+    assert nlms["stopped"] is None and all(r > 1.0 for r in nlms["ratio_to_pd"])
+    assert diverged["stopped"] is not None
+    assert (tmp_path / "sixdof.md").exists() and (tmp_path / "sixdof_learning.png").exists()
 
 
 @pytest.mark.slow

@@ -333,22 +333,34 @@ class PumaPlant:
         """The exact weights for the current payload, with V = Phi . W.
 
         3 DOF: the Table-1 coefficients, (17,), (16,), (10,). 6 DOF: the coefficients
-        of :meth:`basis`, the generated symbolic basis, one tensor per joint.
+        of the generated symbolic basis. Either way ``basis()(q, qd, qdd)[j] @ W[j]``
+        is joint j's voltage.
         """
         if self._dof == 3:
             return table1_true_weights(self.params, self._chain, dtype)
         return self.basis().true_weights(self._chain, self._motors, dtype)
 
     def basis(self):
-        """The symbolic subsystem basis of this arm's structure (:mod:`felnn.symbolic`),
-        derived from the nominal description and cached on disk. It depends only on the
-        kinematics and on which inertial parameters are zero, so a payload does not
-        change it; a learner may use it, as the paper's learner used Table 1."""
-        if self._basis is None:
-            from felnn.symbolic import symbolic_basis
+        """The subsystem basis that :meth:`true_weights` is the weight vector of.
 
-            self._basis = symbolic_basis(puma260_chain(self.params, dof=self._dof), gravity=self.params.gravity,
-                                         sign_width=self.params.coulomb_width)  # fmt: skip
+        3 DOF: Table 1 (:class:`felnn.Table1Basis`); the generator's compact form gives
+        the same 43 functions (tested). 6 DOF: the symbolic basis of this arm's
+        structure (:mod:`felnn.symbolic`, proportional terms merged within each kind:
+        160 subsystems, the exact basis FEL learns fastest with), derived from the
+        nominal description and cached on disk. Neither depends on the payload, which
+        changes the weights only; a learner may use the basis, as the paper's learner
+        used Table 1.
+        """
+        if self._basis is None:
+            if self._dof == 3:
+                from felnn.models import Table1Basis
+
+                self._basis = Table1Basis(sign_width=self.params.coulomb_width)
+            else:
+                from felnn.symbolic import symbolic_basis
+
+                self._basis = symbolic_basis(puma260_chain(self.params, dof=self._dof), gravity=self.params.gravity,
+                                             merge="kind", sign_width=self.params.coulomb_width)  # fmt: skip
         return self._basis
 
     def close(self) -> None:
