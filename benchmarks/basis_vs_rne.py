@@ -6,7 +6,10 @@ argument that the basis would win on parallel hardware. Here, in one run:
 
 - the generated basis in torch (subsystems, then V = Phi . W), batched, in two forms:
   the plant's learner basis (proportional terms merged within a kind) and the paper's
-  form (``merge="compact"``, the one to set against its 942 subsystems);
+  form (``merge="compact"``, the one to set against its 942 subsystems); and the
+  merged basis through ``torch.compile`` (``compiled_features``: Phi as one fused
+  kernel; ``compiled_voltages``: V = Phi . W fused, Phi never stored), whose compile
+  time (about a minute per function and dtype on 2 cores) is printed, not timed;
 - PyBullet ``calculateInverseDynamics`` in a loop;
 - a batched torch RNE (``felnn.plant.rne``);
 - pinocchio's RNEA in a loop, when ``pinocchio`` is installed (``pip install pin``).
@@ -16,6 +19,7 @@ state), float64 and float32 where it applies, on CPU and on CUDA when present. T
 are the best of several repeats; ratios are to pinocchio, or to PyBullet without it.
 
     python benchmarks/basis_vs_rne.py [--sizes 1,1000,100000] [--threads N] [--device cpu|cuda|all]
+        [--no-compile]
 """
 
 import argparse
@@ -36,6 +40,7 @@ ap.add_argument("--loop-cap", type=int, default=10000, help="most states for the
 ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
 ap.add_argument("--device", default="all", choices=("cpu", "cuda", "all"))
 ap.add_argument("--json", default=None, help="also write the rows here")
+ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
 args = ap.parse_args()
 if args.threads:
     torch.set_num_threads(args.threads)
@@ -80,6 +85,8 @@ def best_time(fn, device, repeats):
 
 
 rows = []
+compile_seconds = {}
+merged, merged_weights = next(iter(bases.values()))
 
 
 def record(method, device, dtype, n, seconds, states_timed):
@@ -100,6 +107,26 @@ for device in devices:
 
                 with torch.no_grad():
                     record(name, device, dtype, n, best_time(basis_call, device, repeats), n)
+
+            if not args.no_compile:
+                w = [x.to(dtype=dtype, device=device) for x in merged_weights]
+                fused = {
+                    "merged basis, compiled Phi, then Phi . W": lambda q=q, qd=qd, qdd=qdd, w=w: torch.stack(
+                        [f @ wj for f, wj in zip(merged.compiled_features()(q, qd, qdd), w, strict=True)], -1
+                    ),
+                    "merged basis, compiled V = Phi . W fused": lambda q=q, qd=qd, qdd=qdd, w=w: (
+                        merged.compiled_voltages()(q, qd, qdd, w)
+                    ),
+                }
+                for name, fn in fused.items():
+                    key = (name, device, dtype)
+                    if key not in compile_seconds:
+                        t0 = time.perf_counter()
+                        with torch.no_grad():
+                            fn()
+                        compile_seconds[key] = time.perf_counter() - t0
+                    with torch.no_grad():
+                        record(name + " (torch)", device, dtype, n, best_time(fn, device, repeats), n)
 
             def rne_call(q=q, qd=qd, qdd=qdd):
                 return rne(chain, q, qd, qdd, gravity)
@@ -157,6 +184,8 @@ print(f"# basis vs RNE, 6-DOF PUMA; torch {torch.__version__}, "
       + (f" ({torch.cuda.get_device_name(0)})" if "cuda" in devices else "")
       + f"; CPU {cpu}; pinocchio {pin_version or 'not installed'}")  # fmt: skip
 print(f"# ratio = time per state / {reference} at the same number of states (or its largest)")
+for (name, device, dtype), sec in compile_seconds.items():
+    print(f"# torch.compile of '{name}' on {device}, {str(dtype).replace('torch.', '')}: {sec:.0f} s (first call)")
 print("| method | device | dtype | states | us per state | call (ms) | ratio |")
 print("|---|---|---|---|---|---|---|")
 for r in rows:

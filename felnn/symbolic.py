@@ -547,7 +547,57 @@ def features(q, qd, qdd, sign_width, tabs):
     out = torch.zeros(sum(SIZES), q.shape[1], dtype=q.dtype, device=q.device)
     out.index_add_(0, column, m[mono] * ratio[:, None])
     return tuple(f.T.reshape(*batch, f.shape[0]) for f in out.split(SIZES, dim=0))
+
+
+def _straight(q, qd, qdd, sign_width):
+    # The same subsystems as straight-line code, one line per monomial: slow eagerly (a
+    # kernel per line), but torch.compile fuses it into one loop over the states.
+{straight}
+
+
+def features_fused(q, qd, qdd, sign_width):
+    """``features`` in the form for torch.compile; (..., 6) inputs of any batch shape."""
+    return tuple(torch.stack(cols, -1) for cols in _straight(q, qd, qdd, sign_width))
+
+
+def voltages_fused(q, qd, qdd, sign_width, weights):
+    """V_j = sum_k f_jk w_jk without materializing the subsystems, for torch.compile."""
+    rows = _straight(q, qd, qdd, sign_width)
+    return torch.stack([sum(c * w[k] for k, c in enumerate(cols)) for cols, w in zip(rows, weights)], -1)
 '''
+
+
+def _straight_line(derivation: Derivation, parent: list[int], atom: list[int], terms: list[list]) -> str:
+    """The body of the generated ``_straight``: atoms, monomials, subsystems."""
+    n, T, R = derivation.n, len(derivation.angles), len(derivation.rates)
+    out = [
+        "    x = q.unbind(-1)",
+        "    v = qd.unbind(-1)",
+        "    a = qdd.unbind(-1)",
+        "    m0 = torch.ones_like(x[0])",
+    ]
+    atoms = [None]
+    for i, g in enumerate(derivation.angles):
+        out.append(f"    phi{i} = " + " + ".join(f"x[{j}]" for j in g))
+    atoms += [f"torch.cos(phi{i})" for i in range(T)] + [f"torch.sin(phi{i})" for i in range(T)]
+    atoms += ["(" + " + ".join(f"v[{j}]" for j in g) + ")" for g in derivation.rates[:R]]
+    atoms += [f"a[{i}]" for i in range(n)] + [f"torch.tanh(v[{i}] / sign_width)" for i in range(n)]
+    out += [f"    t{k} = {expr}" for k, expr in enumerate(atoms) if k]
+    for k in range(1, len(parent)):
+        out.append(f"    m{k} = m{parent[k]} * t{atom[k]}" if parent[k] else f"    m{k} = t{atom[k]}")
+    sums: dict[tuple[int, int], list[str]] = {}
+    for j, k, r, mono in terms:
+        m = f"m{mono}"
+        sums.setdefault((j, k), []).append(m if r == 1.0 else f"-{m}" if r == -1.0 else f"{r!r} * {m}")
+    joints = []
+    for j, subs in enumerate(derivation.subsystems):
+        names = []
+        for k in range(len(subs)):
+            out.append(f"    f{j}_{k} = " + " + ".join(sums[(j, k)]))
+            names.append(f"f{j}_{k}")
+        joints.append("(" + ", ".join(names) + ",)")
+    out.append("    return (" + ", ".join(joints) + ",)")
+    return "\n".join(out)
 
 
 def _atom_names(derivation: Derivation) -> list[str]:
@@ -601,6 +651,7 @@ def _render(derivation: Derivation, key: str) -> str:
         version=_GENERATOR_VERSION, key=key, n=n, angles=[list(a) for a in derivation.angles],
         rates=[list(a) for a in derivation.rates], sizes=sizes, kinds=json.dumps(kinds), names=json.dumps(names),
         weights=json.dumps(weights), parent=parent, atom=atom, levels=levels, terms=json.dumps(terms),
+        straight=_straight_line(derivation, parent, atom, terms),
     )  # fmt: skip
 
 
@@ -644,6 +695,7 @@ class SymbolicBasis:
         self.kinds = tuple(tuple(x) for x in module.KINDS)
         self.weight_forms = tuple(tuple(x) for x in module.WEIGHTS)
         self._tables: dict = {}
+        self._compiled: dict = {}
         #: States per evaluation chunk on large batches.
         self.chunk = 1024
 
@@ -658,10 +710,7 @@ class SymbolicBasis:
 
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> tuple[torch.Tensor, ...]:
         n = self.n_joints
-        for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
-            if x.shape[-1:] != (n,):
-                raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
-        q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
+        q, qd, qdd = self._checked(q, qd, qdd)
         key = (q.device, q.dtype)
         if key not in self._tables:
             self._tables[key] = self._module.tables(q.device, q.dtype)
@@ -676,6 +725,46 @@ class SymbolicBasis:
             for k in range(0, flat[0].shape[0], self.chunk)
         ]
         return tuple(torch.cat(cols, 0).reshape(*batch, -1) for cols in zip(*parts, strict=True))
+
+    def _checked(self, q, qd, qdd):
+        n = self.n_joints
+        for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+            if x.shape[-1:] != (n,):
+                raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
+        return torch.broadcast_tensors(q, qd, qdd)
+
+    def compiled_features(self):
+        """The basis as one fused kernel: ``torch.compile`` of the generated straight-line
+        form. Same signature and outputs as calling the basis (to rounding); about 3x
+        faster on large CPU batches, but the first call per dtype and device compiles
+        (about a minute for the 6-DOF arm on 2 cores; needs a C++ compiler on CPU).
+        """
+        if self._compiled.get("features") is None:
+            fn = torch.compile(self._module.features_fused, dynamic=True)
+            width = self.sign_width
+
+            def features(q, qd, qdd):
+                return fn(*self._checked(q, qd, qdd), width)
+
+            self._compiled["features"] = features
+        return self._compiled["features"]
+
+    def compiled_voltages(self):
+        """``V(q, qd, qdd, weights)`` -> (..., n): sum_k f_jk w_jk fused into one kernel
+        without materializing the subsystems (the model's forward pass, for a benchmark
+        or a controller with fixed weights). Compiles on first use, as
+        :meth:`compiled_features`."""
+        if self._compiled.get("voltages") is None:
+            fn = torch.compile(self._module.voltages_fused, dynamic=True)
+            width = self.sign_width
+
+            def voltages(q, qd, qdd, weights):
+                if [tuple(w.shape) for w in weights] != [(s,) for s in self.sizes]:
+                    raise ValueError(f"weights must have shapes {[(s,) for s in self.sizes]}")
+                return fn(*self._checked(q, qd, qdd), width, list(weights))
+
+            self._compiled["voltages"] = voltages
+        return self._compiled["voltages"]
 
     def true_weights(self, chain, motors, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
         """Weights (V per unit subsystem) for a chain and its motors (``MotorParams``)."""

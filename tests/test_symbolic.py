@@ -2,6 +2,7 @@
 written here, PyBullet's own inverse dynamics, and the hand-written Table 1."""
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -247,6 +248,28 @@ def test_every_form_is_exact_on_an_arm_with_three_parallel_joints(merge):
         text = " ".join(n for row in basis.names for n in row)
         assert "C234" in text or "S234" in text
         assert "(d2+d3+d4)^2" in text
+
+
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None, reason="inductor needs a C++ compiler")
+def test_compiled_basis_matches_the_eager_one():
+    """The straight-line form through torch.compile gives the eager subsystems and
+    voltages to rounding (3-DOF compact basis: small enough to compile in seconds)."""
+    basis = symbolic_basis(puma260_chain(Puma260Params()))
+    q, qd, qdd = _states(3, 500, seed=11)
+    weights = [torch.randn(s, generator=torch.Generator().manual_seed(s), dtype=torch.float64) for s in basis.sizes]
+    eager = basis(q, qd, qdd)
+    fused = basis.compiled_features()(q, qd, qdd)
+    for e, f in zip(eager, fused, strict=True):
+        torch.testing.assert_close(f, e, rtol=PHYSICS_RTOL, atol=1e-12)
+    v = basis.compiled_voltages()(q, qd, qdd, weights)
+    torch.testing.assert_close(
+        v, torch.stack([f @ w for f, w in zip(eager, weights)], -1), rtol=PHYSICS_RTOL, atol=1e-12
+    )
+    # Another batch shape does not need its own compile or break the result.
+    part = basis.compiled_features()(q[:6].reshape(2, 3, 3), qd[:6].reshape(2, 3, 3), qdd[:6].reshape(2, 3, 3))
+    torch.testing.assert_close(part[0].reshape(6, -1), eager[0][:6], rtol=PHYSICS_RTOL, atol=1e-12)
+    with pytest.raises(ValueError, match="weights must have shapes"):
+        basis.compiled_voltages()(q, qd, qdd, weights[:2])
 
 
 @pytest.mark.parametrize("merge", ["compact", "kind"])
