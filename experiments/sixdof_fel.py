@@ -81,7 +81,7 @@ for rule in args.rules.split(","):
     opt = felnn.make_learning_rule(config, model, train)
     with felnn.PumaPlant(dof=6) as p:
         h = felnn.run(p, model, pd, train, args.repetitions, opt, keep_traces=())
-        truth = p.true_weights() if args.basis == "merged" else basis.true_weights(p._chain, p._motors)
+        truth = p.true_weights() if args.basis == "merged" else basis.true_weights(p.chain, p.params.motors_for(6))
     after_test = evaluate(model, test)
     pd_train = torch.tensor(results["pd_train_mse"])
     diverged = torch.full((6,), float("inf"))  # a run that stopped in its first repetition

@@ -803,7 +803,8 @@ def symbolic_basis(
 
     Args:
         chain: A :class:`felnn.plant.chain.Chain` (revolute joints about coordinate axes,
-            link frames parallel to the world at q = 0).
+            link frames parallel to the world at q = 0), or a plant with a ``chain``
+            attribute such as :class:`felnn.PumaPlant`.
         gravity: Gravitational acceleration along -z (m/s^2).
         structural: Treat parameters that are exactly zero in ``chain`` as zero.
         merge: ``"compact"`` (the paper's form; Table 1 on the 3-DOF PUMA), ``"kind"``,
@@ -819,6 +820,9 @@ def symbolic_basis(
     """
     if not sign_width > 0:
         raise ValueError(f"sign_width must be positive, got {sign_width!r}")
+    chain = getattr(chain, "chain", chain)
+    if not (hasattr(chain, "axes") and hasattr(chain, "origins") and hasattr(chain, "bodies")):
+        raise ValueError(f"expected a Chain or a plant with a .chain, got {type(chain).__name__}")
     form = _form(merge, angle_sums, eliminate)
     key = _description_key(chain, gravity, structural, form)
     folder = Path(cache_dir) if cache_dir is not None else _cache_dir()

@@ -87,7 +87,7 @@ def test_basis_times_true_weights_is_rne_and_pybullet(dof, payload):
     plant = PumaPlant(dof=dof)
     if payload:
         plant.attach_payload(payload)
-    chain, motors, p = plant._chain, plant.params.motors_for(dof), plant.params
+    chain, motors, p = plant.chain, plant.params.motors_for(dof), plant.params
     q, qd, qdd = _states(dof, 40, seed=dof)
     ref = np.stack([
         _numpy_rne(chain, motors, p.coulomb_width, p.gravity, a.numpy(), b.numpy(), c.numpy())
@@ -190,6 +190,9 @@ def test_compact_form_writes_angle_sums_and_group_rates():
     chain = puma260_chain(Puma260Params(), dof=6)
     plain = symbolic_basis(chain, angle_sums=False, eliminate="sin")
     assert plain.sizes == symbolic_basis(chain, merge="none").sizes
+    # A plant stands for its chain.
+    with PumaPlant() as plant:
+        assert symbolic_basis(plant).path == symbolic_basis(puma260_chain(plant.params)).path
 
 
 def test_generated_module_is_cached_and_regenerated_on_change(tmp_path):
@@ -302,6 +305,8 @@ def test_generator_rejects_what_it_cannot_do():
         derive(skew)
     with pytest.raises(ValueError, match="merge must be one of"):
         derive(puma260_chain(Puma260Params()), merge="some")
+    with pytest.raises(ValueError, match="expected a Chain.*str"):
+        symbolic_basis("puma")
     with pytest.raises(ValueError, match="eliminate must be one of.*'tan'"):
         symbolic_basis(puma260_chain(Puma260Params()), eliminate="tan")
     with pytest.raises(ValueError, match="angle_sums must be.*'yes'"):

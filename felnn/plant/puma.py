@@ -125,6 +125,12 @@ class PumaPlant:
         return self._dof
 
     @property
+    def chain(self):
+        """The arm's description (:class:`felnn.plant.chain.Chain`), with the current
+        payload: ground truth, for :func:`felnn.symbolic_basis`, tests and reports."""
+        return self._chain
+
+    @property
     def time(self) -> float:
         """Simulated time since the last reset (s)."""
         return self._steps * self.physics_dt
