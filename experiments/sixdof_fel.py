@@ -8,11 +8,16 @@ and RLS over the same normalized subsystems are run for comparison. The normaliz
 rule's tau must grow with the number of subsystems per joint (up to 38 here, against
 17 in Table 1): the 3-DOF default of 3 s makes joints 1-2 worse, 10 s does not.
 
+``--train exciting`` trains on ``felnn.exciting_pattern(dof=6)`` instead (12 s, designed
+for persistent excitation of the 160 subsystems; 15 repetitions give the same 3
+simulated minutes as 30 of the 6 s movement).
+
 ``--basis compact`` learns over the paper's form instead (915 subsystems, up to 285 per
 joint; ``felnn.symbolic_basis(chain)``), the setting of the paper's future work.
 
     python experiments/sixdof_fel.py [--repetitions 30] [--rules normalized,nlms,rls]
-        [--basis merged|compact] [--rule-tau 10] [--rls-delta 0.03] [--out runs/sixdof]
+        [--train default|exciting] [--basis merged|compact] [--rule-tau 10] [--rls-delta 0.03]
+        [--out runs/sixdof]
 """
 
 import argparse
@@ -31,6 +36,8 @@ ap.add_argument("--repetitions", type=int, default=30)
 ap.add_argument("--rules", default="normalized,nlms,rls")
 ap.add_argument("--rule-tau", type=float, default=10.0, help="tau of the normalized rule (s); 3 s diverges here")
 ap.add_argument("--rls-delta", type=float, default=0.03, help="RLS prior variance (0.003 for --basis compact)")
+ap.add_argument("--train", default="default", choices=("default", "exciting"),
+                help="default: the 6 s multisine below; exciting: felnn.exciting_pattern(dof=6)")  # fmt: skip
 ap.add_argument("--basis", default="merged", choices=("merged", "compact"),
                 help="merged: PumaPlant(dof=6).basis() (160); compact: the paper's form (915)")  # fmt: skip
 ap.add_argument("--out", default="runs/sixdof")
@@ -52,6 +59,8 @@ test = felnn.multisine(
     phases=((2.0, 0.5), (1.5, 0.3), (0.3, 1.7), (1.0, 2.2), (2.5, 0.4), (0.7, 1.9)),
     period=3.0, duration=6.0, dt=0.01,
 )  # fmt: skip
+if args.train == "exciting":
+    train = felnn.exciting_pattern(dof=6)
 plant = felnn.PumaPlant(dof=6)
 train.check_limits(plant.params.limits_for(6))
 test.check_limits(plant.params.limits_for(6))
@@ -72,7 +81,7 @@ def evaluate(model, traj):
     return h.mse[-1] if h.stopped is None else torch.full((6,), float("inf"))
 
 
-results = {"basis": args.basis, "counts": basis.counts(), "pd_train_mse": evaluate(None, train).tolist(),
+results = {"train": args.train, "train_seconds": len(train) * train.dt, "basis": args.basis, "counts": basis.counts(), "pd_train_mse": evaluate(None, train).tolist(),
            "pd_test_mse": evaluate(None, test).tolist(), "rules": {}}  # fmt: skip
 fig, ax = plt.subplots(figsize=(7, 4))
 for rule in args.rules.split(","):
@@ -100,7 +109,7 @@ for rule in args.rules.split(","):
     ax.plot(range(1, len(h) + 1), res["curve_mean_over_joints"], label=rule)
     print(rule, json.dumps({k: v for k, v in res.items() if k != "curve_mean_over_joints"}), flush=True)
 ax.set_yscale("log")
-ax.set_xlabel("repetition (6 s each)")
+ax.set_xlabel(f"repetition ({len(train) * train.dt:g} s each)")
 ax.set_ylabel("MSE / PD alone, mean over the 6 joints")
 ax.set_title(f"6-DOF FEL, {sum(basis.sizes)} generated subsystems")
 ax.legend()

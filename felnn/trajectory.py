@@ -199,15 +199,24 @@ def test_pattern(dt: float = 0.01) -> Trajectory:
     )
 
 
-def exciting_pattern(dt: float = 0.01) -> Trajectory:
-    """A persistently exciting 6 s movement for identifying the weights.
+def exciting_pattern(dt: float = 0.01, dof: int = 3) -> Trajectory:
+    """A persistently exciting movement for identifying the weights.
 
-    Four harmonics per joint with larger swings of joints 2 and 3 than
+    ``dof=3``: 6 s, four harmonics per joint with larger swings of joints 2 and 3 than
     :func:`training_pattern`. Found by a random search (``experiments/design_exciting.py``)
     that minimized the condition number of the RMS-normalized Table-1 regressor Gram
     matrix: about 450 / 410 / 80 for joints 1-3, against 5e4 / 1e4 / 120 for the
     training pattern, with peak feedforward under 5 V and speeds about 1 rad/s RMS.
+
+    ``dof=6``: 12 s, five harmonics per joint, from the same search over the 160 merged
+    generated subsystems of ``PumaPlant(dof=6).basis()`` (``--dof 6``; see the README
+    for its condition numbers), within the joint limits and 8 V.
     """
+    if dof not in (3, 6):
+        raise ValueError(f"dof must be 3 or 6, got {dof!r}")
+    if dof == 6:
+        return multisine(_EXCITING_6DOF["centre"], _EXCITING_6DOF["amplitudes"], _EXCITING_6DOF["phases"],
+                         period=12.0, duration=12.0, dt=dt)  # fmt: skip
     return multisine(
         centre=(0.0, 0.6, 0.9),
         amplitudes=(
@@ -271,3 +280,25 @@ def random_multisine(
     if limits is not None:
         traj.check_limits(limits)
     return traj
+
+
+# Found by ``python experiments/design_exciting.py --dof 6`` (1000 candidates, seed 1).
+_EXCITING_6DOF = {
+    "centre": (-0.052, 0.51, 0.98, 0.043, 0.379, -0.009),
+    "amplitudes": (
+        (0.703, 0.381, 0.266, 0.211, 0.215),
+        (0.68, 0.489, 0.165, 0.265, 0.177),
+        (0.883, 0.292, 0.222, 0.199, 0.235),
+        (0.881, 0.435, 0.369, 0.429, 0.252),
+        (1.046, 0.546, 0.316, 0.346, 0.296),
+        (0.86, 0.77, 0.598, 0.25, 0.357),
+    ),
+    "phases": (
+        (0.645, 2.492, 0.83, 5.36, 0.266),
+        (4.26, 3.834, 6.278, 3.144, 1.525),
+        (0.543, 1.453, 3.837, 3.444, 3.274),
+        (1.523, 1.75, 1.54, 3.197, 3.574),
+        (5.47, 4.483, 1.439, 3.115, 5.686),
+        (3.835, 0.418, 4.311, 0.104, 1.871),
+    ),
+}

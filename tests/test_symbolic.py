@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import PHYSICS_RTOL
 
+import felnn
 from felnn import BasisInverseDynamics, Puma260Params, PumaPlant, table1_features
 from felnn.plant.chain import puma260_chain
 from felnn.plant.table1_weights import table1_true_weights
@@ -375,6 +376,37 @@ def test_sixdof_fel_script_smoke(tmp_path, basis):
     assert nlms["stopped"] is None and all(r > 1.0 for r in nlms["ratio_to_pd"])
     assert diverged["stopped"] is not None
     assert (tmp_path / "sixdof.md").exists() and (tmp_path / "sixdof_learning.png").exists()
+
+
+def test_six_dof_exciting_pattern_is_feasible_and_better_conditioned():
+    """felnn.exciting_pattern(dof=6): periodic, within the limits and 8 V, and its
+    normalized regressor is far better conditioned than the plain 6 s movement of
+    experiments/sixdof_fel.py, whose Gram matrix is numerically singular."""
+    plant = PumaPlant(dof=6)
+    tr = felnn.exciting_pattern(dof=6)
+    assert tr.n_joints == 6 and tr.duration == pytest.approx(12.0)
+    tr.check_limits(plant.params.limits_for(6))
+    assert plant.inverse_dynamics(tr.q, tr.qd, tr.qdd).abs().max() < 8.0
+    plain = felnn.multisine(
+        (0.0, 0.6, 0.9, 0.0, 0.4, 0.0),
+        ((0.6, 0.3, 0.15), (0.5, 0.25, 0.12), (0.5, 0.25, 0.1), (0.8, 0.3, 0.2), (0.6, 0.3, 0.1), (0.9, 0.4, 0.2)),
+        ((0.0, 1.3, 2.1), (0.4, 2.0, 0.7), (1.1, 0.2, 2.8), (2.2, 0.9, 1.7), (0.6, 2.4, 0.3), (1.5, 0.1, 2.6)),
+        period=6.0, duration=6.0, dt=0.01,
+    )  # fmt: skip
+
+    def conditions(traj):
+        out = []
+        for f in plant.basis()(traj.q, traj.qd, traj.qdd):
+            z = f / f.square().mean(0).sqrt()
+            eig = torch.linalg.eigvalsh(z.T @ z / len(z))
+            out.append((eig[-1] / eig[0].abs()).item())
+        return out
+
+    designed, before = conditions(tr), conditions(plain)
+    assert max(designed) < 1e6 and min(before[:3]) > 1e9
+    with pytest.raises(ValueError, match="dof must be 3 or 6"):
+        felnn.exciting_pattern(dof=4)
+    plant.close()
 
 
 @pytest.mark.slow
