@@ -87,6 +87,7 @@ def best_time(fn, device, repeats):
 rows = []
 compile_seconds = {}
 merged, merged_weights = next(iter(bases.values()))
+merged_features, merged_voltages = merged.compiled_features(), merged.compiled_voltages()
 
 
 def record(method, device, dtype, n, seconds, states_timed):
@@ -112,10 +113,10 @@ for device in devices:
                 w = [x.to(dtype=dtype, device=device) for x in merged_weights]
                 fused = {
                     "merged basis, compiled Phi, then Phi . W": lambda q=q, qd=qd, qdd=qdd, w=w: torch.stack(
-                        [f @ wj for f, wj in zip(merged.compiled_features()(q, qd, qdd), w, strict=True)], -1
+                        [f @ wj for f, wj in zip(merged_features(q, qd, qdd), w, strict=True)], -1
                     ),
-                    "merged basis, compiled V = Phi . W fused": lambda q=q, qd=qd, qdd=qdd, w=w: (
-                        merged.compiled_voltages()(q, qd, qdd, w)
+                    "merged basis, compiled V = Phi . W fused": lambda q=q, qd=qd, qdd=qdd, w=w: merged_voltages(
+                        q, qd, qdd, w
                     ),
                 }
                 for name, fn in fused.items():

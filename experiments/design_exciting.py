@@ -20,6 +20,7 @@ import random
 import torch
 
 import felnn
+from felnn.trajectory import rms_scaled_amplitudes
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--dof", type=int, default=3, choices=(3, 6))
@@ -54,9 +55,7 @@ def candidate_6dof():
     amps, phases = [], []
     for rms_speed in (0.7, 0.7, 0.7, 1.0, 1.0, 1.2):
         raw = [random.uniform(0.5, 1.5) / (h + 1) for h in range(harmonics)]
-        w = [2.0 * math.pi * (h + 1) / period for h in range(harmonics)]
-        rms = math.sqrt(sum((a * wh) ** 2 for a, wh in zip(raw, w, strict=True)) / 2)
-        amps.append([a * rms_speed / rms for a in raw])
+        amps.append(rms_scaled_amplitudes(raw, rms_speed, period))
         phases.append([random.uniform(0, 2 * math.pi) for _ in range(harmonics)])
     return centre, amps, phases, period, 8.0
 

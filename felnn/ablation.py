@@ -306,21 +306,22 @@ def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bo
             todo.append(job)
     reused = len(results)
     workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
+
+    def finished(job, result) -> None:
+        results[job] = result
+        if progress:
+            print(f"done {job} in {result['wall_s']:.1f} s", flush=True)
+
     if todo and workers == 1:
         for job in todo:
-            results[job] = _job_to_cache(config, key, *job)
-            if progress:
-                print(f"done {job} in {results[job]['wall_s']:.1f} s", flush=True)
+            finished(job, _job_to_cache(config, key, *job))
     elif todo:
         # Slow jobs first, so that the pool does not end waiting on one of them.
         todo.sort(key=lambda j: (not LEARNERS[j[0]] or LEARNERS[j[0]].get("model") != "mlp", j))
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(_job_to_cache, config, key, *job): job for job in todo}
             for fut in as_completed(futures):
-                job = futures[fut]
-                results[job] = fut.result()
-                if progress:
-                    print(f"done {job} in {results[job]['wall_s']:.1f} s", flush=True)
+                finished(futures[fut], fut.result())
     summary = summarize(config, [results[j] for j in jobs])
     summary["jobs_run"], summary["jobs_reused"] = len(todo), reused
     (Path(config.logdir) / "results.json").write_text(json.dumps(summary, indent=1))

@@ -24,7 +24,7 @@ feedback voltage stays the only teacher:
 - ``"nlms"``: :class:`NLMSOptimizer`, normalized LMS, the step divided by ||f / s||^2
   per joint.
 - ``"rls"``: :class:`RLSOptimizer`, exponentially weighted recursive least squares
-  with a bounded covariance trace.
+  that forgets towards its prior, so that its covariance stays bounded.
 
 The weights always stay in physical units (volts per unit of the subsystem output),
 so they compare directly with the plant's true coefficients. NLMS and RLS need the
@@ -259,18 +259,14 @@ class NLMSOptimizer(FELOptimizer):
     needs_features = True
 
     def __init__(self, params: Iterable, mu: float = 0.02, eps: float = 1.0, dt: float = 0.01, scales=None):
-        _positive("step size mu", mu)
-        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
-            raise ValueError(f"Invalid regularizer eps: {eps!r} (must be non-negative)")
-        Optimizer.__init__(
-            self,
-            params,
-            {"tau": 1.0, "dt": float(dt), "scales": _as_tensors(scales), "mu": float(mu), "eps": float(eps)},
-        )
+        Optimizer.__init__(self, params, {"tau": 1.0, "dt": dt, "scales": _as_tensors(scales), "mu": mu, "eps": eps})
 
     def _check_group(self, group: dict) -> None:
         super()._check_group(group)
         _positive("step size mu", group["mu"])
+        eps = group["eps"]
+        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"Invalid regularizer eps: {eps!r} (must be non-negative)")
 
     def _update(self, p, grad, f, group, i) -> None:
         s2 = self._scale_sq(p, group, i)
@@ -322,14 +318,18 @@ class RLSOptimizer(FELOptimizer):
         dt: float = 0.01,
         scales=None,
     ):
-        if not (isinstance(forgetting, (int, float)) and 0 < forgetting <= 1):
-            raise ValueError(f"Invalid forgetting factor: {forgetting!r} (must be in (0, 1])")
-        _positive("prior covariance delta", delta)
         defaults = {
-            "tau": 1.0, "dt": float(dt), "scales": _as_tensors(scales),
-            "forgetting": float(forgetting), "delta": float(delta), "regularized": bool(regularized),
+            "tau": 1.0, "dt": dt, "scales": _as_tensors(scales),
+            "forgetting": forgetting, "delta": delta, "regularized": bool(regularized),
         }  # fmt: skip
         Optimizer.__init__(self, params, defaults)
+
+    def _check_group(self, group: dict) -> None:
+        super()._check_group(group)
+        lam = group["forgetting"]
+        if not (isinstance(lam, (int, float)) and 0 < lam <= 1):
+            raise ValueError(f"Invalid forgetting factor: {lam!r} (must be in (0, 1])")
+        _positive("prior covariance delta", group["delta"])
 
     def _information(self, p, group) -> torch.Tensor:
         state = self.state[p]

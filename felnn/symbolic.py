@@ -556,7 +556,7 @@ def _straight(q, qd, qdd, sign_width):
 
 
 def features_fused(q, qd, qdd, sign_width):
-    """``features`` in the form for torch.compile; (..., 6) inputs of any batch shape."""
+    """``features`` in the form for torch.compile; (..., N) inputs of any batch shape."""
     return tuple(torch.stack(cols, -1) for cols in _straight(q, qd, qdd, sign_width))
 
 
@@ -569,7 +569,7 @@ def voltages_fused(q, qd, qdd, sign_width, weights):
 
 def _straight_line(derivation: Derivation, parent: list[int], atom: list[int], terms: list[list]) -> str:
     """The body of the generated ``_straight``: atoms, monomials, subsystems."""
-    n, T, R = derivation.n, len(derivation.angles), len(derivation.rates)
+    n, T = derivation.n, len(derivation.angles)
     out = [
         "    x = q.unbind(-1)",
         "    v = qd.unbind(-1)",
@@ -580,7 +580,7 @@ def _straight_line(derivation: Derivation, parent: list[int], atom: list[int], t
     for i, g in enumerate(derivation.angles):
         out.append(f"    phi{i} = " + " + ".join(f"x[{j}]" for j in g))
     atoms += [f"torch.cos(phi{i})" for i in range(T)] + [f"torch.sin(phi{i})" for i in range(T)]
-    atoms += ["(" + " + ".join(f"v[{j}]" for j in g) + ")" for g in derivation.rates[:R]]
+    atoms += ["(" + " + ".join(f"v[{j}]" for j in g) + ")" for g in derivation.rates]
     atoms += [f"a[{i}]" for i in range(n)] + [f"torch.tanh(v[{i}] / sign_width)" for i in range(n)]
     out += [f"    t{k} = {expr}" for k, expr in enumerate(atoms) if k]
     for k in range(1, len(parent)):
@@ -629,8 +629,8 @@ def _render(derivation: Derivation, key: str) -> str:
             text = []
             for exps, ratio in sub["terms"]:
                 factors = tuple(1 + a for a, e in enumerate(exps) for _ in range(e))
-                rows.append((j, k, float(Fraction(ratio)), factors))
                 r = Fraction(ratio)
+                rows.append((j, k, float(r), factors))
                 text.append(("" if r == 1 else f"{r}*") + _monomial_name(exps, atom_names))
             names[j].append(" + ".join(text))
             kinds[j].append(sub["kind"])
@@ -733,38 +733,39 @@ class SymbolicBasis:
                 raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
         return torch.broadcast_tensors(q, qd, qdd)
 
+    def _compiled_fn(self, name: str):
+        """``torch.compile`` of one of the generated module's fused functions, made once."""
+        if name not in self._compiled:
+            self._compiled[name] = torch.compile(getattr(self._module, name), dynamic=True)
+        return self._compiled[name]
+
     def compiled_features(self):
         """The basis as one fused kernel: ``torch.compile`` of the generated straight-line
         form. Same signature and outputs as calling the basis (to rounding); about 3x
         faster on large CPU batches, but the first call per dtype and device compiles
         (about a minute for the 6-DOF arm on 2 cores; needs a C++ compiler on CPU).
         """
-        if self._compiled.get("features") is None:
-            fn = torch.compile(self._module.features_fused, dynamic=True)
-            width = self.sign_width
+        fn = self._compiled_fn("features_fused")
 
-            def features(q, qd, qdd):
-                return fn(*self._checked(q, qd, qdd), width)
+        def features(q, qd, qdd):
+            return fn(*self._checked(q, qd, qdd), self.sign_width)
 
-            self._compiled["features"] = features
-        return self._compiled["features"]
+        return features
 
     def compiled_voltages(self):
         """``V(q, qd, qdd, weights)`` -> (..., n): sum_k f_jk w_jk fused into one kernel
         without materializing the subsystems (the model's forward pass, for a benchmark
         or a controller with fixed weights). Compiles on first use, as
         :meth:`compiled_features`."""
-        if self._compiled.get("voltages") is None:
-            fn = torch.compile(self._module.voltages_fused, dynamic=True)
-            width = self.sign_width
+        fn = self._compiled_fn("voltages_fused")
+        shapes = [(s,) for s in self.sizes]
 
-            def voltages(q, qd, qdd, weights):
-                if [tuple(w.shape) for w in weights] != [(s,) for s in self.sizes]:
-                    raise ValueError(f"weights must have shapes {[(s,) for s in self.sizes]}")
-                return fn(*self._checked(q, qd, qdd), width, list(weights))
+        def voltages(q, qd, qdd, weights):
+            if [tuple(w.shape) for w in weights] != shapes:
+                raise ValueError(f"weights must have shapes {shapes}")
+            return fn(*self._checked(q, qd, qdd), self.sign_width, list(weights))
 
-            self._compiled["voltages"] = voltages
-        return self._compiled["voltages"]
+        return voltages
 
     def true_weights(self, chain, motors, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
         """Weights (V per unit subsystem) for a chain and its motors (``MotorParams``)."""

@@ -8,7 +8,15 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Trajectory", "exciting_pattern", "multisine", "random_multisine", "test_pattern", "training_pattern"]
+__all__ = [
+    "Trajectory",
+    "exciting_pattern",
+    "multisine",
+    "random_multisine",
+    "rms_scaled_amplitudes",
+    "test_pattern",
+    "training_pattern",
+]
 
 
 def _check_samples(name: str, x: torch.Tensor, n: int | None = None) -> None:
@@ -212,23 +220,19 @@ def exciting_pattern(dt: float = 0.01, dof: int = 3) -> Trajectory:
     generated subsystems of ``PumaPlant(dof=6).basis()`` (``--dof 6``; see the README
     for its condition numbers), within the joint limits and 8 V.
     """
-    if dof not in (3, 6):
+    if dof not in _EXCITING:
         raise ValueError(f"dof must be 3 or 6, got {dof!r}")
-    if dof == 6:
-        return multisine(_EXCITING_6DOF["centre"], _EXCITING_6DOF["amplitudes"], _EXCITING_6DOF["phases"],
-                         period=12.0, duration=12.0, dt=dt)  # fmt: skip
-    return multisine(
-        centre=(0.0, 0.6, 0.9),
-        amplitudes=(
-            (0.530, 0.177, 0.189, 0.303),
-            (0.760, 0.203, 0.209, 0.068),
-            (0.860, 0.282, 0.134, 0.228),
-        ),
-        phases=((3.493, 1.300, 5.410, 5.685), (0.598, 1.753, 3.464, 1.146), (3.353, 2.803, 1.931, 2.207)),
-        period=6.0,
-        duration=6.0,
-        dt=dt,
-    )
+    p = _EXCITING[dof]
+    return multisine(p["centre"], p["amplitudes"], p["phases"], period=p["period"], duration=p["period"], dt=dt)
+
+
+def rms_scaled_amplitudes(raw: Sequence[float], rms_speed: float, period: float) -> list[float]:
+    """Harmonic amplitudes ``raw`` (harmonic h has frequency h / ``period``) scaled so
+    that the joint's RMS speed over a period is ``rms_speed`` (rad/s)."""
+    w = [2.0 * math.pi * (h + 1) / period for h in range(len(raw))]
+    # RMS of sum a_h w_h cos(...) over a period is sqrt(sum (a_h w_h)^2 / 2).
+    rms = math.sqrt(sum((a * wh) ** 2 for a, wh in zip(raw, w, strict=True)) / 2)
+    return [a * rms_speed / rms for a in raw]
 
 
 def random_multisine(
@@ -270,10 +274,7 @@ def random_multisine(
     centres, amps, phases = [], [], []
     for j in range(n):
         raw = [(0.5 + u[j][h]) / (h + 1) for h in range(harmonics)]
-        w = [2.0 * math.pi * (h + 1) / base_period for h in range(harmonics)]
-        # RMS of sum a_h w_h cos(...) over a period is sqrt(sum (a_h w_h)^2 / 2).
-        rms = math.sqrt(sum((a * wh) ** 2 for a, wh in zip(raw, w, strict=True)) / 2)
-        amps.append([a * rms_speed[j] / rms for a in raw])
+        amps.append(rms_scaled_amplitudes(raw, rms_speed[j], base_period))
         phases.append([2.0 * math.pi * u[j][harmonics + h] for h in range(harmonics)])
         centres.append(centre[j] + centre_spread * (2.0 * u[j][-1] - 1.0))
     traj = multisine(centres, amps, phases, base_period / speed, duration, dt)
@@ -282,23 +283,37 @@ def random_multisine(
     return traj
 
 
-# Found by ``python experiments/design_exciting.py --dof 6`` (1000 candidates, seed 1).
-_EXCITING_6DOF = {
-    "centre": (-0.052, 0.51, 0.98, 0.043, 0.379, -0.009),
-    "amplitudes": (
-        (0.703, 0.381, 0.266, 0.211, 0.215),
-        (0.68, 0.489, 0.165, 0.265, 0.177),
-        (0.883, 0.292, 0.222, 0.199, 0.235),
-        (0.881, 0.435, 0.369, 0.429, 0.252),
-        (1.046, 0.546, 0.316, 0.346, 0.296),
-        (0.86, 0.77, 0.598, 0.25, 0.357),
-    ),
-    "phases": (
-        (0.645, 2.492, 0.83, 5.36, 0.266),
-        (4.26, 3.834, 6.278, 3.144, 1.525),
-        (0.543, 1.453, 3.837, 3.444, 3.274),
-        (1.523, 1.75, 1.54, 3.197, 3.574),
-        (5.47, 4.483, 1.439, 3.115, 5.686),
-        (3.835, 0.418, 4.311, 0.104, 1.871),
-    ),
+# Found by ``python experiments/design_exciting.py [--dof 6]``: 400 candidates, seed 1
+# (3 DOF); 1000 candidates, seed 1 (6 DOF).
+_EXCITING = {
+    3: {
+        "centre": (0.0, 0.6, 0.9),
+        "amplitudes": (
+            (0.530, 0.177, 0.189, 0.303),
+            (0.760, 0.203, 0.209, 0.068),
+            (0.860, 0.282, 0.134, 0.228),
+        ),
+        "phases": ((3.493, 1.300, 5.410, 5.685), (0.598, 1.753, 3.464, 1.146), (3.353, 2.803, 1.931, 2.207)),
+        "period": 6.0,
+    },
+    6: {
+        "centre": (-0.052, 0.51, 0.98, 0.043, 0.379, -0.009),
+        "amplitudes": (
+            (0.703, 0.381, 0.266, 0.211, 0.215),
+            (0.68, 0.489, 0.165, 0.265, 0.177),
+            (0.883, 0.292, 0.222, 0.199, 0.235),
+            (0.881, 0.435, 0.369, 0.429, 0.252),
+            (1.046, 0.546, 0.316, 0.346, 0.296),
+            (0.86, 0.77, 0.598, 0.25, 0.357),
+        ),
+        "phases": (
+            (0.645, 2.492, 0.83, 5.36, 0.266),
+            (4.26, 3.834, 6.278, 3.144, 1.525),
+            (0.543, 1.453, 3.837, 3.444, 3.274),
+            (1.523, 1.75, 1.54, 3.197, 3.574),
+            (5.47, 4.483, 1.439, 3.115, 5.686),
+            (3.835, 0.418, 4.311, 0.104, 1.871),
+        ),
+        "period": 12.0,
+    },
 }

@@ -110,6 +110,8 @@ class PumaPlant:
         self._coul = [mm.coulomb for mm in m]
         self._gain = [mm.gain for mm in m]
         self._inv_width = 1.0 / self.params.coulomb_width
+        # The n-joint step works on arrays; the 3-joint one (_advance) on the lists above.
+        self._motor_arrays = tuple(np.array(x) for x in (self._arm, self._gain, self._visc, self._coul))
         self._steps = 0
         self._states = None
         self._last_list = [0.0] * dof
@@ -224,9 +226,8 @@ class PumaPlant:
         sim = self._sim
         get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
         set_torques, step = sim.set_torques, sim.step
-        arm = np.array(self._arm)
-        cv = np.array(self._gain) * np.array(v)
-        visc, coul = np.array(self._visc), np.array(self._coul)
+        arm, gain, visc, coul = self._motor_arrays
+        cv = gain * np.array(v)
         iw = self._inv_width
         zero = [0.0] * self._dof
         states = self._states if self._states is not None else get_states()
@@ -314,7 +315,7 @@ class PumaPlant:
     # ------------------------------------------------------------------ truth
     def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Voltage (V) that realizes (q, qd, qdd) now, by the independent Newton-Euler
-        model plus the motor model; shapes (..., 3). Ignores the voltage limit."""
+        model plus the motor model; shapes (..., dof). Ignores the voltage limit."""
         return _inverse_dynamics(self.params, self._chain, *self._tensors(q, qd, qdd), motors=self._motors)
 
     def frozen_inverse_dynamics(self):
@@ -329,7 +330,7 @@ class PumaPlant:
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
         """Joint accelerations (rad/s^2) under voltage (no saturation), by the
-        independent model; shapes (..., 3)."""
+        independent model; shapes (..., dof)."""
         return _forward_dynamics(self.params, self._chain, *self._tensors(q, qd, voltage), motors=self._motors)
 
     def _tensors(self, *xs):
