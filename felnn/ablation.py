@@ -24,6 +24,7 @@ import json
 import math
 import os
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -36,6 +37,7 @@ from felnn.control import PDController
 from felnn.experiments import ExperimentConfig, evaluate, make_learning_rule, make_model_for
 from felnn.learning import run
 from felnn.models import BasisInverseDynamics
+from felnn.storage import RunLock, atomic_write_json, atomic_write_text, finite_json
 from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
 
 __all__ = ["CONDITIONS", "LEARNERS", "AblationConfig", "run_ablation", "run_job", "summarize"]
@@ -268,21 +270,64 @@ def _cache_path(config: AblationConfig, learner: str, condition: str, seed: int)
     return Path(config.logdir) / "cache" / f"{learner}-{condition}-seed{seed}.json"
 
 
-def _load_cached(path: Path, key: str) -> dict | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+#: Fields every cached job holds, with their types (None allowed where listed).
+_JOB_FIELDS = {
+    "learner": (str,), "condition": (str,), "seed": (int,), "key": (str,), "stopped": (str, type(None)),
+    "mode_switch": (int, type(None)), "pd_train_mse": (list,), "pd_test_mse": (list,), "curve": (list,),
+    "train_rel": (float, int), "reps_to_10x": (int, type(None)), "reps_to_100x": (int, type(None)),
+    "ms_ff": (float, int), "ms_fb": (float, int), "ms_total": (float, int), "wall_s": (float, int),
+}  # fmt: skip
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"non-finite number {name}")
+
+
+def _cache_problem(data, config: AblationConfig, job: tuple) -> str | None:
+    """Why a parsed cache entry cannot be used for ``job``, or None if it can."""
+    if not isinstance(data, dict):
+        return f"expected a JSON object, found {type(data).__name__}"
+    for name, kinds in _JOB_FIELDS.items():
+        if name not in data:
+            return f"field {name!r} is missing"
+        if not isinstance(data[name], kinds) or isinstance(data[name], bool):
+            return f"field {name!r} is {data[name]!r}"
+    if (data["learner"], data["condition"], data["seed"]) != job:
+        return f"it holds job {(data['learner'], data['condition'], data['seed'])}, not {job}"
+    if not data["curve"] or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in data["curve"]):
+        return "field 'curve' is not a list of numbers"
+    if "test_rel" in data:
+        gen = data.get("generalization")
+        if not isinstance(gen, dict) or any(
+            not isinstance(gen.get(str(s)), list) or not gen[str(s)] for s in config.speeds
+        ):
+            return "field 'generalization' does not hold every speed"
+    return None
+
+
+def _load_cached(path: Path, key: str, config: AblationConfig | None = None, job: tuple | None = None) -> dict | None:
+    """A finished job from the cache, or None. An entry of other settings (another
+    key) is simply stale; an unreadable or malformed one is reported and recomputed."""
+    if not path.exists():
         return None
-    return data if data.get("key") == key else None
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"), parse_constant=_reject_constant)
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        warnings.warn(f"ablation cache entry {path} is unreadable ({e}); recomputing it", stacklevel=2)
+        return None
+    if isinstance(data, dict) and data.get("key") != key:
+        return None
+    problem = _cache_problem(data, config, job) if config is not None and job is not None else None
+    if problem is not None:
+        warnings.warn(f"ablation cache entry {path} is invalid ({problem}); recomputing it", stacklevel=2)
+        return None
+    return data
 
 
 def _job_to_cache(config: AblationConfig, key: str, learner: str, condition: str, seed: int) -> dict:
     result = run_job(config, learner, condition, seed, key)
-    path = _cache_path(config, learner, condition, seed)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result))
-    tmp.replace(path)  # atomic: an interrupted write leaves no half file
-    return result
+    atomic_write_json(_cache_path(config, learner, condition, seed), result, indent=None)
+    return finite_json(result)
 
 
 def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bool = False) -> dict:
@@ -293,13 +338,21 @@ def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bo
         use_cache: Reuse finished jobs from ``<logdir>/cache`` written by the same
             job-defining settings.
         progress: Print one line per finished job.
+
+    Raises:
+        felnn.storage.RunLockedError: Another process runs an ablation in ``config.logdir``.
     """
     (Path(config.logdir) / "cache").mkdir(parents=True, exist_ok=True)
+    with RunLock(config.logdir):
+        return _run_ablation(config, use_cache, progress)
+
+
+def _run_ablation(config: AblationConfig, use_cache: bool, progress: bool) -> dict:
     key = config.job_key()
     jobs = [(lr, c, s) for c in config.conditions for lr in config.learners for s in range(config.seeds)]
     results, todo = {}, []
     for job in jobs:
-        cached = _load_cached(_cache_path(config, *job), key) if use_cache else None
+        cached = _load_cached(_cache_path(config, *job), key, config, job) if use_cache else None
         if cached is not None:
             results[job] = cached
         else:
@@ -324,7 +377,7 @@ def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bo
                 finished(futures[fut], fut.result())
     summary = summarize(config, [results[j] for j in jobs])
     summary["jobs_run"], summary["jobs_reused"] = len(todo), reused
-    (Path(config.logdir) / "results.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_json(Path(config.logdir) / "results.json", summary)
     return summary
 
 
@@ -377,7 +430,7 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
         "generalization.md": _gen_table(config, rows),
     }
     for name, text in tables.items():
-        (out / name).write_text(text)
+        atomic_write_text(out / name, text)
     figures = _plots(config, rows, out)
     return {"config": asdict(config), "rows": rows, "tables": list(tables), "figures": figures}
 

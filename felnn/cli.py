@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from felnn.ablation import CONDITIONS, LEARNERS, AblationConfig, run_ablation
-from felnn.experiments import CONFIG_RULES, ExperimentConfig, run_experiment
+from felnn.experiments import CONFIG_RULES, ExperimentConfig, RunInterrupted, run_experiment
+from felnn.storage import CorruptFileError, RunLockedError, finite_json
 
 _PRESETS = ("exp1", "exp2", "exp3", "exp4")
 
@@ -25,21 +26,27 @@ def _tau(text: str):
     return value
 
 
-def _setting(text: str) -> tuple[str, object]:
-    """``key=value`` with value parsed as JSON when it can be (numbers, null, lists)."""
+def _setting(text: str) -> tuple[str, str]:
+    """``key=value``; the value is parsed later against the field's type."""
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"--set takes key=value, got {text!r}")
     key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except json.JSONDecodeError:
-        return key.strip(), value
+    if not key.strip():
+        raise argparse.ArgumentTypeError(f"--set takes key=value, got {text!r}")
+    return key.strip(), value
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="felnn", description="Feedback-error-learning experiments (Miyamoto et al. 1988)")
+    p = argparse.ArgumentParser(
+        prog="felnn",
+        description="Feedback-error-learning experiments (Miyamoto et al. 1988)",
+        epilog="exit codes: 0 done, 1 stopped (divergence, an unusable file, a busy folder), 2 bad input, 130 Ctrl-C",
+    )
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback")
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run one of the paper's experiments")
+    r = sub.add_parser("run", help="run one of the paper's experiments", parents=[debug])
     r.add_argument("preset", choices=_PRESETS)
     r.add_argument("--repetitions", type=int, help="repetitions of the 6 s pattern (default 300)")
     r.add_argument("--logdir", help="output root (default runs)")
@@ -50,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--train", choices=("training", "exciting", "test"), help="training trajectory")
     r.add_argument(
         "--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
-        help="any ExperimentConfig field, e.g. --set rls_forgetting=0.999 (repeatable)",
+        help="any ExperimentConfig field, parsed by its type, e.g. --set rls_forgetting=0.999 (repeatable)",
     )  # fmt: skip
     r.add_argument("--seed", type=int)
     r.add_argument("--payload-at", type=int, dest="payload_at")
@@ -59,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    a = sub.add_parser("ablate", help="every learner and baseline under Exp II/III gains, over seeds")
+    a = sub.add_parser("ablate", help="every learner and baseline under Exp II/III gains, over seeds", parents=[debug])
     a.add_argument("--quick", action="store_true", help="the few-minute version (2 seeds, 6 + 3 repetitions)")
     a.add_argument("--learners", type=_names, help="comma-separated subset of " + ",".join(LEARNERS))
     a.add_argument("--conditions", type=_names, help="comma-separated subset of " + ",".join(CONDITIONS))
@@ -86,15 +93,11 @@ def _ablate(args) -> int:
     overrides = _given(
         args, ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
     )
-    try:
-        config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
-    except ValueError as e:
-        print(f"felnn: error: {e}", file=sys.stderr)
-        return 2
+    config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
     try:
         summary = run_ablation(config, use_cache=not args.no_cache, progress=not args.quiet)
     except KeyboardInterrupt:
-        print(f"\nfelnn: interrupted; finished jobs are cached in {config.logdir}/cache", file=sys.stderr)
+        print(f"\nfelnn: interrupted; finished jobs are cached in {Path(config.logdir) / 'cache'}", file=sys.stderr)
         return 130
     out = Path(config.logdir)
     print((out / "table.md").read_text())
@@ -102,34 +105,61 @@ def _ablate(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
+                              "payload_at", "checkpoint_every"))  # fmt: skip
+    for key, text in args.set:
+        overrides[key] = ExperimentConfig.parse_value(key, text)
+    if args.no_figures:
+        overrides["figures"] = False
+    config = ExperimentConfig.preset(args.preset, **overrides)
+    try:
+        res = run_experiment(config, resume=not args.no_resume, progress=not args.quiet)
+    except RunInterrupted as e:
+        if e.checkpoint is not None:
+            print(
+                f"\nfelnn: interrupted; checkpoint written to {e.checkpoint} (next repetition {e.next_repetition}); "
+                "run the same command again to resume",
+                file=sys.stderr,
+            )
+        else:
+            print("\nfelnn: interrupted before anything was written", file=sys.stderr)
+        return 130
+    summary = {k: res[k] for k in ("mse_first", "mse_last", "mse_ratio", "stopped") if k in res}
+    for k in ("test_mse_before", "test_mse_after", "payload", "weight_rel_error"):
+        if k in res:
+            summary[k] = res[k]
+    print(json.dumps(finite_json(summary), indent=1))
+    print(f"outputs in {config.out_dir}")
+    if res.get("stopped") is not None:
+        print(
+            f"felnn: run stopped: {res['stopped']}; results.json and the checkpoint hold the last good repetition",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+#: Expected failures -> exit code: bad input 2; an unusable file or folder 1.
+_EXIT_CODES = ((ValueError, 2), (TypeError, 2), (CorruptFileError, 1), (RunLockedError, 1), (OSError, 1))
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.command == "ablate":
-        return _ablate(args)
-    if args.command == "run":
-        overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
-                                  "payload_at", "checkpoint_every"))  # fmt: skip
-        overrides.update(dict(args.set))
-        if args.no_figures:
-            overrides["figures"] = False
-        try:
-            config = ExperimentConfig.preset(args.preset, **overrides)
-        except ValueError as e:
-            print(f"felnn: error: {e}", file=sys.stderr)
-            return 2
-        try:
-            res = run_experiment(config, resume=not args.no_resume, progress=not args.quiet)
-        except KeyboardInterrupt:
-            print(f"\nfelnn: interrupted; checkpoint written to {config.out_dir / 'checkpoint.pt'}", file=sys.stderr)
-            return 130
-        summary = {k: res[k] for k in ("mse_first", "mse_last", "mse_ratio", "stopped") if k in res}
-        for k in ("test_mse_before", "test_mse_after", "payload", "weight_rel_error"):
-            if k in res:
-                summary[k] = res[k]
-        print(json.dumps(summary, indent=1))
-        print(f"outputs in {config.out_dir}")
-        return 0 if res.get("stopped") is None else 1
-    return 2
+    handler = {"run": _run, "ablate": _ablate}[args.command]
+    if getattr(args, "debug", False):
+        return handler(args)
+    try:
+        return handler(args)
+    except KeyboardInterrupt:
+        print("\nfelnn: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # one clear line instead of a traceback; --debug shows it
+        code = next((c for kind, c in _EXIT_CODES if isinstance(e, kind)), None)
+        kind = "error" if code is not None else f"unexpected {type(e).__name__}"
+        text = " ".join(str(e).split()) or type(e).__name__
+        print(f"felnn: {kind}: {text} (--debug shows the traceback)", file=sys.stderr)
+        return 1 if code is None else code
 
 
 if __name__ == "__main__":

@@ -132,9 +132,19 @@ class FELController:
         self._queue.append(v_fb)
         return self._queue.pop(0)
 
-    def feedback_voltage(self, q_d: list[float], qd_d: list[float], q_measured: list[float]) -> list[float]:
-        """V_f that reaches the motor this period (after the delay), on Python floats."""
-        return self.delayed(self.feedback.compute(q_d, qd_d, q_measured))
+    @property
+    def needs_velocity(self) -> bool:
+        """Whether the feedback uses the measured joint velocity (``velocity="true"``)."""
+        return getattr(self.feedback, "velocity", "difference") == "true"
+
+    def feedback_voltage(
+        self, q_d: list[float], qd_d: list[float], q_measured: list[float], qd_measured: list[float] | None = None
+    ) -> list[float]:
+        """V_f that reaches the motor this period (after the delay), on Python floats.
+
+        ``qd_measured`` (rad/s) is needed when the feedback uses the measured velocity.
+        """
+        return self.delayed(self.feedback.compute(q_d, qd_d, q_measured, qd_measured))
 
     def __call__(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor, q_measured: torch.Tensor):
         """Returns (V, V_i, V_f), each float64 of shape (n,), for one sample (n,)."""

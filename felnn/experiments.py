@@ -8,189 +8,37 @@ controller state, history; loadable with ``torch.load(weights_only=True)``).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 import math
 import random
+import signal
+import threading
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
+from felnn import storage
+from felnn.config import CONFIG_RULES, TABLE2_TAU, ConfigMismatchError, ExperimentConfig
 from felnn.control import FELController, PDController
 from felnn.learning import History, run
 from felnn.models import BasisInverseDynamics, make_model
-from felnn.optim import RULES, make_optimizer
+from felnn.optim import make_optimizer
+from felnn.storage import CorruptFileError, RunLock
 from felnn.trajectory import Trajectory, exciting_pattern, test_pattern, training_pattern
 
-__all__ = ["TABLE2_TAU", "ExperimentConfig", "evaluate", "make_learning_rule", "run_experiment", "weight_report"]
-
-#: Table 2 of the paper: time constants (s) per subsystem, joints 1-3.
-TABLE2_TAU = (
-    (1000.0,) * 3 + (3000.0,) * 4 + (700.0,) * 4 + (1000.0,) + (2000.0,) * 3 + (700.0,) * 2,
-    (1000.0,) * 12 + (700.0,) + (100.0,) * 3,
-    (1000.0,) * 2 + (2000.0,) + (1000.0,) * 4 + (700.0,) + (500.0,) * 2,
-)
+__all__ = [
+    "CONFIG_RULES",
+    "TABLE2_TAU",
+    "ExperimentConfig",
+    "RunInterrupted",
+    "evaluate",
+    "make_learning_rule",
+    "run_experiment",
+    "weight_report",
+]
 
 _TRAJECTORIES = {"training": training_pattern, "test": test_pattern, "exciting": exciting_pattern}
-
-#: Learning rules a config can name: the FEL family, plus Adam fed with the same
-#: feedback-voltage gradient (a documented variant, not the paper's rule).
-CONFIG_RULES = (*RULES, "adam")
-
-
-@dataclass
-class ExperimentConfig:
-    """One run. Presets: :meth:`preset` ``("exp1" ... "exp4")``.
-
-    Attributes:
-        name: Run name; outputs go to ``<logdir>/<name>``.
-        kp: Proportional gain (V/rad).
-        kd: Derivative gain (V s/rad).
-        tau: Learning time constant (s): a number, ``"table2"``, or per-joint lists.
-        repetitions: Repetitions of the 6 s training pattern (300 = 30 minutes).
-        payload_at: Repetition before which the payload is attached, or None.
-        payload_mass: Payload mass (kg); 0.315 in the paper.
-        model: ``"basis"`` or ``"mlp"``.
-        mlp_hidden: Hidden width of the MLP.
-        mlp_tau: Time constant for the MLP's parameters (s); tau applies to the basis.
-        rule: Learning rule: ``"paper"`` (Eq. 2 with ``tau``), ``"normalized"`` (one
-            common ``rule_tau`` over RMS-normalized subsystems), ``"nlms"``, ``"rls"``
-            (both over normalized subsystems), or ``"adam"`` (Adam on the feedback-voltage
-            gradient). The scales are the RMS sizes over the desired training trajectory.
-        rule_tau: Common time constant (s) of the ``"normalized"`` rule.
-        nlms_mu: NLMS step size per control period.
-        nlms_eps: NLMS regularizer (units of ||f / s||^2).
-        rls_forgetting: RLS forgetting factor per control period.
-        rls_delta: RLS initial covariance (V^2 per scaled weight^2).
-        rls_regularized: RLS forgets towards its prior (bounded covariance) or plainly.
-        adam_lr: Adam learning rate.
-        seed: Seed for torch and random (MLP initialization).
-        logdir: Root of the outputs.
-        train: Training trajectory name (``"training"`` or ``"test"``).
-        test: Test trajectory name, evaluated before and after learning; None skips it.
-        checkpoint_every: Repetitions between checkpoints.
-        physics_dt: Physics step (s).
-        control_dt: Control period (s).
-        feedback_delay: Feedback delay in control periods.
-        velocity: PD velocity source, ``"difference"`` or ``"true"``.
-        figures: Write the PNG figures.
-    """
-
-    name: str = "exp1"
-    kp: float = 60.0
-    kd: float = 1.2
-    tau: float | str | list = 1000.0
-    repetitions: int = 300
-    payload_at: int | None = None
-    payload_mass: float = 0.315
-    model: str = "basis"
-    mlp_hidden: int = 64
-    mlp_tau: float = 10.0
-    rule: str = "paper"
-    rule_tau: float = 3.0
-    nlms_mu: float = 0.03
-    nlms_eps: float = 1.0
-    rls_forgetting: float = 0.9995
-    rls_delta: float = 0.03
-    rls_regularized: bool = True
-    adam_lr: float = 1e-3
-    seed: int = 0
-    logdir: str = "runs"
-    train: str = "training"
-    test: str | None = "test"
-    checkpoint_every: int = 50
-    physics_dt: float = 1e-3
-    control_dt: float = 1e-2
-    feedback_delay: int = 0
-    velocity: str = "difference"
-    figures: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
-        if not (isinstance(self.repetitions, int) and self.repetitions > 0):
-            raise ValueError(f"repetitions must be a positive integer, got {self.repetitions!r}")
-        if self.model not in ("basis", "mlp"):
-            raise ValueError(f"model must be 'basis' or 'mlp', got {self.model!r}")
-        if isinstance(self.tau, str):
-            if self.tau != "table2":
-                raise ValueError(f"tau must be a number, 'table2' or per-joint lists, got {self.tau!r}")
-        elif isinstance(self.tau, (int, float)):
-            if not (math.isfinite(self.tau) and self.tau > 0):
-                raise ValueError(f"tau must be positive, got {self.tau!r}")
-        else:
-            for j, row in enumerate(self.tau):
-                if any(not (math.isfinite(float(t)) and float(t) > 0) for t in row):
-                    raise ValueError(f"tau for joint {j + 1} must be positive, got {list(row)!r}")
-        for name in ("mlp_tau", "rule_tau", "nlms_mu", "rls_delta", "adam_lr"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if self.rule not in CONFIG_RULES:
-            raise ValueError(f"rule must be one of {list(CONFIG_RULES)}, got {self.rule!r}")
-        if self.rule in ("nlms", "rls", "normalized") and self.model != "basis":
-            raise ValueError(f"rule {self.rule!r} needs the basis model (linear in its weights), got {self.model!r}")
-        if not (isinstance(self.rls_forgetting, (int, float)) and 0 < self.rls_forgetting <= 1):
-            raise ValueError(f"rls_forgetting must be in (0, 1], got {self.rls_forgetting!r}")
-        if not (isinstance(self.nlms_eps, (int, float)) and self.nlms_eps >= 0):
-            raise ValueError(f"nlms_eps must be non-negative, got {self.nlms_eps!r}")
-        if not isinstance(self.rls_regularized, bool):
-            raise ValueError(f"rls_regularized must be true or false, got {self.rls_regularized!r}")
-        if self.payload_at is not None and not (0 <= self.payload_at):
-            raise ValueError(f"payload_at must be a non-negative repetition index, got {self.payload_at!r}")
-        if not (self.payload_mass >= 0 and math.isfinite(self.payload_mass)):
-            raise ValueError(f"payload_mass must be non-negative, got {self.payload_mass!r}")
-        for name in ("train", "test"):
-            v = getattr(self, name)
-            if v is not None and v not in _TRAJECTORIES:
-                raise ValueError(f"{name} trajectory must be one of {sorted(_TRAJECTORIES)}, got {v!r}")
-        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every > 0):
-            raise ValueError(f"checkpoint_every must be a positive integer, got {self.checkpoint_every!r}")
-
-    @classmethod
-    def preset(cls, preset: str, /, **overrides) -> ExperimentConfig:
-        """The paper's experiments (REFERENCE section 1), with optional overrides
-        (including ``name``, the run's output folder)."""
-        presets = {
-            "exp1": {"name": "exp1", "kp": 60.0, "kd": 1.2, "tau": 1000.0},
-            "exp2": {"name": "exp2", "kp": 60.0, "kd": 1.2, "tau": "table2"},
-            "exp3": {"name": "exp3", "kp": 20.0, "kd": 0.4, "tau": "table2"},
-            "exp4": {"name": "exp4", "kp": 60.0, "kd": 1.2, "tau": "table2", "payload_at": 150},
-        }
-        if preset not in presets:
-            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(presets)}")
-        return cls.from_dict({**presets[preset], **overrides})
-
-    @classmethod
-    def from_dict(cls, values: dict) -> ExperimentConfig:
-        """Build from a dict; an unknown key is a ``ValueError`` naming it."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown config key(s) {unknown}; known keys are {sorted(known)}")
-        return cls(**values)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @property
-    def out_dir(self) -> Path:
-        return Path(self.logdir) / self.name
-
-    def tau_for(self, model) -> float | list[torch.Tensor]:
-        """The optimizer's tau argument for this model."""
-        if not isinstance(model, BasisInverseDynamics):
-            return float(self.mlp_tau)
-        if isinstance(self.tau, (int, float)):
-            return float(self.tau)
-        rows = TABLE2_TAU if self.tau == "table2" else self.tau
-        if [len(r) for r in rows] != list(model.sizes):
-            raise ValueError(f"tau has {[len(r) for r in rows]} entries per joint, model has {list(model.sizes)}")
-        return [torch.tensor([float(t) for t in r], dtype=torch.float64) for r in rows]
 
 
 def make_learning_rule(config: ExperimentConfig, model, train: Trajectory) -> torch.optim.Optimizer:
@@ -286,13 +134,64 @@ def _recovery(mse2: list[float], at: int) -> dict:
     }
 
 
-def _checkpoint(path: Path, snapshot: dict, history: History, extra: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({**snapshot, "history": history.state_dict(), **extra}, tmp)
-    tmp.replace(path)
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) ended a run.
+
+    Attributes:
+        checkpoint: The checkpoint the run resumes from, or None if nothing was written.
+        next_repetition: The repetition a resumed run starts with.
+    """
+
+    def __init__(self, checkpoint: Path | None, next_repetition: int) -> None:
+        super().__init__()
+        self.checkpoint = checkpoint
+        self.next_repetition = next_repetition
 
 
-def _snapshot(rep, model, optimizer, plant, ctrl) -> dict:
+class _Interrupts:
+    """SIGINT during a run, made safe.
+
+    The first SIGINT asks the loop to stop at the end of the current repetition; a
+    second one stops at once. Neither ever lands inside a checkpoint write
+    (:meth:`critical`). Only the main thread can own signals; elsewhere nothing changes.
+    """
+
+    def __init__(self) -> None:
+        self.requested = 0
+        self._critical = 0
+        self._installed = False
+        self._old = None
+
+    def __enter__(self) -> _Interrupts:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.requested += 1
+        if self.requested >= 2 and not self._critical:
+            raise KeyboardInterrupt
+
+    def begin(self) -> None:
+        """Enter a section that no SIGINT may interrupt (a checkpoint write)."""
+        self._critical += 1
+
+    def end(self) -> None:
+        self._critical -= 1
+
+    def __exit__(self, *exc) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._old)
+            self._installed = False
+
+
+def _snapshot(rep: int, model, optimizer, plant, ctrl, history: History, fixed: dict) -> dict:
+    """Everything a checkpoint holds, taken in one step at a repetition boundary.
+
+    The history is part of it, so that the history and the state always belong to the
+    same repetition; ``fixed`` carries what does not change (config, test baseline).
+    """
     return {
         "next_repetition": rep,
         "model": copy.deepcopy(model.state_dict()),
@@ -300,67 +199,131 @@ def _snapshot(rep, model, optimizer, plant, ctrl) -> dict:
         "plant": plant.get_state(),
         "controller": ctrl.state_dict(),
         "rng": torch.get_rng_state(),
+        "history": history.state_dict(),
+        **fixed,
     }
+
+
+def _resume(ckpt_path: Path, config: ExperimentConfig) -> dict | None:
+    try:
+        found = storage.load_checkpoint(ckpt_path)
+    except CorruptFileError as e:
+        raise CorruptFileError(f"{e}; start over with --no-resume (resume=False in Python)") from e
+    if found is None:
+        return None
+    ck, _ = found
+    if not isinstance(ck.get("config"), dict):
+        raise CorruptFileError(f"{ckpt_path} holds no config")
+    differences = config.differences(ck["config"])
+    if differences:
+        raise ConfigMismatchError(ckpt_path, differences)
+    return ck
+
+
+def _prepare_out_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise NotADirectoryError(f"cannot create the run folder {out}: a file is in the way") from None
 
 
 def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: bool = False) -> dict:
     """Run (or resume) one experiment and write its outputs; returns the results dict.
 
+    The run holds ``<out_dir>/.lock`` while it works (a second run in the same folder
+    raises :class:`felnn.storage.RunLockedError`). It checkpoints every
+    ``config.checkpoint_every`` repetitions, at the end, on divergence and on Ctrl-C;
+    rerunning resumes bitwise exactly. If the arm or the weights diverge, the run
+    stops, and the checkpoint and ``results.json`` hold the last good repetition, with
+    the reason under ``"stopped"``.
+
     Args:
         config: The experiment.
         resume: Continue from ``checkpoint.pt`` in the output folder if it exists.
         progress: Show a progress bar.
+
+    Raises:
+        RunInterrupted: On Ctrl-C, after the checkpoint is written.
+        ConfigMismatchError: The checkpoint was written by another config.
+        felnn.storage.CorruptFileError: Every checkpoint in the folder is damaged.
+        felnn.storage.RunLockedError: Another process runs in the folder.
     """
+    out = config.out_dir
+    _prepare_out_dir(out)
+    with RunLock(out), _Interrupts() as interrupts:
+        return _run_locked(config, out, resume, progress, interrupts)
+
+
+def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: bool, interrupts: _Interrupts) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
-    from felnn import figures
-
-    out = config.out_dir
-    out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
+    ck = _resume(ckpt_path, config) if resume else None
     _seed(config.seed)
     train = _TRAJECTORIES[config.train](config.control_dt)
     test = _TRAJECTORIES[config.test](config.control_dt) if config.test else None
     plant = _make_plant(config)
-    model = make_model_for(config)
-    optimizer = make_learning_rule(config, model, train)
-    pd = PDController(config.kp, config.kd, config.control_dt, velocity=config.velocity)
-    ctrl = FELController(model, pd, config.feedback_delay)
-    history = History.for_joints(train.n_joints)
-    start, extra = 0, {}
-    if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=True)
-        if ck.get("config") != config.to_dict():
-            raise ValueError(f"{ckpt_path} was written by a different config; remove it or use resume=False")
-        model.load_state_dict(ck["model"])
-        optimizer.load_state_dict(ck["optimizer"])
-        plant.set_state(ck["plant"])
-        ctrl.load_state_dict(ck["controller"])
-        torch.set_rng_state(ck["rng"])
-        history = History.from_state_dict(ck["history"])
-        start = ck["next_repetition"]
-        extra = {"before_test": ck.get("before_test")}
-    if test is not None and extra.get("before_test") is None:
-        extra["before_test"] = evaluate(model, test, config).state_dict()
+    try:
+        model = make_model_for(config)
+        optimizer = make_learning_rule(config, model, train)
+        pd = PDController(config.kp, config.kd, config.control_dt, n_joints=plant.dof, velocity=config.velocity)
+        ctrl = FELController(model, pd, config.feedback_delay)
+        history = History.for_joints(train.n_joints)
+        start, fixed = 0, {"config": config.to_dict(), "before_test": None}
+        if ck is not None:
+            model.load_state_dict(ck["model"])
+            optimizer.load_state_dict(ck["optimizer"])
+            plant.set_state(ck["plant"])
+            ctrl.load_state_dict(ck["controller"])
+            torch.set_rng_state(ck["rng"])
+            history = History.from_state_dict(ck["history"])
+            start = ck["next_repetition"]
+            fixed["before_test"] = ck.get("before_test")
+        if test is not None and fixed["before_test"] is None:
+            fixed["before_test"] = evaluate(model, test, config).state_dict()
+        # purge_step drops events logged after the checkpoint by an interrupted run.
+        writer = SummaryWriter(str(out), purge_step=start if start > 0 else None)
+        try:
+            if start == 0:
+                writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
+            t0 = time.perf_counter()
+            history = _train(config, plant, model, optimizer, pd, ctrl, train, history, start, fixed, writer,
+                             ckpt_path, progress, interrupts)  # fmt: skip
+            wall = time.perf_counter() - t0
+            return _write_outputs(config, out, model, plant, history, fixed, train, test, wall, writer)
+        finally:
+            writer.close()
+    finally:
+        plant.close()
 
-    # purge_step drops events logged after the checkpoint by an interrupted run.
-    writer = SummaryWriter(str(out), purge_step=start if start > 0 else None)
-    if start == 0:
-        writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
+
+def _train(config, plant, model, optimizer, pd, ctrl, train, history, start, fixed, writer, ckpt_path, progress,
+           interrupts) -> History:  # fmt: skip
+    """The repetitions from ``start`` on, with checkpoints; returns the history of the
+    good repetitions (its ``stopped`` says why the run ended early, if it did)."""
+
+    def checkpoint(snapshot: dict) -> None:
+        interrupts.begin()
+        try:
+            storage.save_checkpoint(ckpt_path, snapshot)
+            writer.flush()
+        finally:
+            interrupts.end()
+
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=config.repetitions, initial=start, desc=config.name, unit="rep")
-    t0 = time.perf_counter()
     keep = {0, config.repetitions - 1}
     if config.payload_at is not None:
         keep |= {config.payload_at - 1, config.payload_at}
-    interrupted = False
-    snapshot = _snapshot(start, model, optimizer, plant, ctrl)
+    snapshot = _snapshot(start, model, optimizer, plant, ctrl, history, fixed)
     rep = start
     try:
-        while rep < config.repetitions:
+        while rep < config.repetitions and history.stopped is None:
+            if interrupts.requested:
+                raise KeyboardInterrupt
             if config.payload_at is not None and rep == config.payload_at:
                 plant.attach_payload(config.payload_mass)
             chunk = run(
@@ -368,84 +331,93 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
                 controller=ctrl, start_repetition=rep, reset=(rep == 0),
                 keep_traces=(0,) if rep in keep else (), progress=bar.update if bar else None,
             )  # fmt: skip
+            if chunk.stopped is not None:
+                # Back to the last good state: the checkpoint, results.json and the
+                # weights in memory all describe the repetition before the divergence.
+                model.load_state_dict(snapshot["model"])
+                optimizer.load_state_dict(copy.deepcopy(snapshot["optimizer"]))
+                history.stopped = chunk.stopped
+                snapshot = {**snapshot, "history": history.state_dict()}
+                checkpoint(snapshot)
+                break
             history.extend(chunk)
             rep += 1
-            if chunk.stopped is not None:
-                # Keep the last good state (the start of the diverging repetition).
-                _checkpoint(ckpt_path, snapshot, history, {"config": config.to_dict(), **extra})
-                break
-            snapshot = _snapshot(rep, model, optimizer, plant, ctrl)
+            snapshot = _snapshot(rep, model, optimizer, plant, ctrl, history, fixed)
             if rep % config.checkpoint_every == 0 or rep == config.repetitions:
-                _checkpoint(ckpt_path, snapshot, history, {"config": config.to_dict(), **extra})
-                writer.flush()
+                checkpoint(snapshot)
     except KeyboardInterrupt:
-        interrupted = True
-        # The snapshot is from the start of the interrupted repetition, so a resume
-        # repeats exactly that repetition.
-        _checkpoint(ckpt_path, snapshot, history, {"config": config.to_dict(), **extra})
-        writer.flush()
-        writer.close()
+        # The snapshot is the end of the last finished repetition: a resume goes on
+        # from exactly there.
+        checkpoint(snapshot)
+        raise RunInterrupted(ckpt_path, snapshot["next_repetition"]) from None
+    finally:
         if bar:
             bar.close()
-        raise
-    finally:
-        if bar and not interrupted:
-            bar.close()
-    wall = time.perf_counter() - t0
+    return history
 
-    results = _results(config, model, plant, history, extra, train, test, wall)
+
+def _write_outputs(config, out: Path, model, plant, history, fixed, train, test, wall, writer) -> dict:
+    from felnn import figures
+
+    results = _results(config, model, plant, history, fixed, train, test, wall)
     test_traces = results.pop("_test_traces", None)
     if config.figures and len(history) > 0:
         paths = figures.experiment_figures(config, history, results, test_traces)
         for p in paths:
             figures.add_to_writer(writer, p)
         results["figures"] = [p.name for p in paths]
-    nan = float("nan")
-    metrics = {
-        "hparam/mse_joint2_last": results["mse_last"][1] if results["mse_last"] else nan,
-        "hparam/mse_ratio_joint2": results["mse_ratio"][1] if results["mse_ratio"] else nan,
-    }
+    metrics = {}
+    if results["mse_last"]:
+        metrics = {"hparam/mse_joint2_last": results["mse_last"][1], "hparam/mse_ratio_joint2": results["mse_ratio"][1]}
+    metrics = {k: v for k, v in metrics.items() if math.isfinite(v)}
     hparams = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in config.to_dict().items()}
     writer.add_hparams(hparams, metrics, run_name=".")
-    writer.close()
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    storage.atomic_write_json(out / "results.json", results)
     if "weights" in results:
-        (out / "weights.md").write_text(_weights_markdown(results["weights"]))
-    plant.close()
+        storage.atomic_write_text(out / "weights.md", _weights_markdown(results["weights"]))
     return results
 
 
-def _results(config, model, plant, history: History, extra, train, test, wall) -> dict:
+def _evaluation(history: History) -> tuple[list | None, str | None]:
+    """MSE per joint of a one-repetition evaluation, or None and why it failed."""
+    if len(history) == 0:
+        return None, history.stopped or "no repetition finished"
+    return history.mse[0].tolist(), None
+
+
+def _results(config, model, plant, history: History, fixed, train, test, wall) -> dict:
     mse, ff, fb = history.mse, history.ms_ff, history.ms_fb
-    if len(history) == 0:  # diverged in the first repetition: nothing to summarize
-        return {
-            "config": config.to_dict(), "repetitions_done": 0, "stopped": history.stopped, "wall_time_s": wall,
-            "mse_joint2": [], "mse_first": None, "mse_last": None, "mse_ratio": None,
-        }  # fmt: skip
+    done = len(history) > 0
     res = {
         "config": config.to_dict(),
         "repetitions_done": len(history),
         "stopped": history.stopped,
         "wall_time_s": wall,
-        "mse_first": mse[0].tolist(),
-        "mse_last": mse[-1].tolist(),
-        "mse_ratio": (mse[0] / mse[-1]).tolist(),
-        "ms_ff_first": ff[0].tolist(),
-        "ms_ff_last": ff[-1].tolist(),
-        "ms_fb_first": fb[0].tolist(),
-        "ms_fb_last": fb[-1].tolist(),
-        "ms_total_last": history.ms_total[-1].tolist(),
-        "mse_joint2": mse[:, 1].tolist(),
+        "mse_first": mse[0].tolist() if done else None,
+        "mse_last": mse[-1].tolist() if done else None,
+        "mse_ratio": (mse[0] / mse[-1]).tolist() if done else None,
+        "ms_ff_first": ff[0].tolist() if done else None,
+        "ms_ff_last": ff[-1].tolist() if done else None,
+        "ms_fb_first": fb[0].tolist() if done else None,
+        "ms_fb_last": fb[-1].tolist() if done else None,
+        "ms_total_last": history.ms_total[-1].tolist() if done else None,
+        "mse_joint2": mse[:, 1].tolist() if done else [],
         "ms_ff": ff.tolist(),
         "ms_fb": fb.tolist(),
         "ms_total": history.ms_total.tolist(),
     }
     if test is not None:
-        before = History.from_state_dict(extra["before_test"])
+        before = History.from_state_dict(fixed["before_test"])
         after = evaluate(model, test, config, payload=0.0)
-        res["test_mse_before"] = before.mse[0].tolist()
-        res["test_mse_after"] = after.mse[0].tolist()
-        res["_test_traces"] = {"before": before.traces[0], "after": after.traces[0]}
+        res["test_mse_before"], why_before = _evaluation(before)
+        res["test_mse_after"], why_after = _evaluation(after)
+        for when, why in (("before", why_before), ("after", why_after)):
+            if why is not None:
+                res[f"test_stopped_{when}"] = why
+                if res["stopped"] is None:
+                    res["stopped"] = f"test evaluation {when} learning: {why}"
+        if why_before is None and why_after is None:
+            res["_test_traces"] = {"before": before.traces[0], "after": after.traces[0]}
     if config.payload_at is not None:
         res["payload"] = _recovery(res["mse_joint2"], config.payload_at)
     if isinstance(model, BasisInverseDynamics):

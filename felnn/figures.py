@@ -10,6 +10,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from felnn.storage import atomic_savefig
+
 __all__ = ["add_to_writer", "experiment_figures", "fig7", "trajectory_figure"]
 
 _JOINTS = ("joint 1", "joint 2", "joint 3")
@@ -17,7 +19,7 @@ _JOINTS = ("joint 1", "joint 2", "joint 3")
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -132,7 +134,7 @@ def experiment_figures(config, history, results: dict, test_traces: dict | None)
     """All figures a run can draw; returns their paths."""
     out = config.out_dir
     paths = [_mse_figure(results, out / "mse.png", config.payload_at)]
-    first, last = min(history.traces), max(history.traces)
+    first, last = (min(history.traces), max(history.traces)) if history.traces else (None, None)
     if first != last:
         before, after = history.traces[first], history.traces[last]
         paths.append(trajectory_figure(before, after, "Fig. 8: training pattern", out / "fig8_training.png"))
@@ -149,8 +151,14 @@ def experiment_figures(config, history, results: dict, test_traces: dict | None)
     other = {"exp2": "exp1", "exp1": "exp2"}.get(config.name)
     other_json = out.parent / (other or "") / "results.json"
     if other and other_json.exists():
-        pair = {config.name: results, other: json.loads(other_json.read_text())}
-        paths.append(fig7(pair["exp1"], pair["exp2"], out / "fig7_exp1_vs_exp2.png"))
+        try:
+            other_results = json.loads(other_json.read_text())
+            other_results["mse_joint2"]
+        except (OSError, ValueError, KeyError, TypeError):
+            other_results = None  # a damaged or foreign file: Fig. 7 needs both runs
+        if other_results is not None:
+            pair = {config.name: results, other: other_results}
+            paths.append(fig7(pair["exp1"], pair["exp2"], out / "fig7_exp1_vs_exp2.png"))
     return paths
 
 

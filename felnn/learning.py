@@ -193,9 +193,20 @@ def run(
         raise ValueError(f"trajectory has {trajectory.n_joints} joints, plant has {n}")
     if abs(trajectory.dt - plant.control_dt) > 1e-12:
         raise ValueError(f"trajectory dt={trajectory.dt} differs from plant control_dt={plant.control_dt}")
-    if snapshot_every < 1:
-        raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every!r}")
+    if not (isinstance(snapshot_every, int) and snapshot_every >= 1):
+        raise ValueError(f"snapshot_every must be an integer >= 1, got {snapshot_every!r}")
     ctrl = controller if controller is not None else FELController(model, feedback)
+    fb_dt = getattr(ctrl.feedback, "dt", None)
+    if fb_dt is not None and abs(fb_dt - plant.control_dt) > 1e-12 * plant.control_dt:
+        raise ValueError(
+            f"the feedback controller's dt={fb_dt!r} differs from the plant's control_dt={plant.control_dt!r}"
+        )
+    fb_joints = getattr(ctrl.feedback, "n_joints", n)
+    if fb_joints != n:
+        raise ValueError(f"the feedback controller has n_joints={fb_joints!r}, the plant has {n} joints")
+    # The measured joint velocity, for a feedback loop that uses it instead of the
+    # difference of the measured angles.
+    measure_velocity = plant.measure_velocity if ctrl.needs_velocity else None
     events = events or {}
     n_samples = len(trajectory)
     keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
@@ -212,9 +223,13 @@ def run(
             f"(BasisInverseDynamics) and fast=True, got {type(model).__name__}"
         )
     if model is not None:
+        # The model runs in its own precision: the desired trajectory (float64) is
+        # converted here, explicitly, once.
+        p0 = next(iter(model.parameters()), None)
+        inputs = [x.to(p0.dtype) if p0 is not None else x for x in (trajectory.q, trajectory.qd, trajectory.qdd)]
         if use_fast:
             with torch.no_grad():
-                feats = model.features(trajectory.q, trajectory.qd, trajectory.qdd)
+                feats = model.features(*inputs)
             rows = [tuple(f[k] for f in feats) for k in range(n_samples)]
             weights = [w.detach() for w in model.weights]
             dot = torch.dot
@@ -223,12 +238,13 @@ def run(
             # A fixed model is a fixed function of the desired trajectory: evaluate it
             # once, batched.
             with torch.no_grad():
-                v_ff_all = model(trajectory.q, trajectory.qd, trajectory.qdd).to(torch.float64).tolist()
+                v_ff_all = model(*inputs).to(torch.float64).tolist()
         else:
-            samples = [(trajectory.q[k], trajectory.qd[k], trajectory.qdd[k]) for k in range(n_samples)]
+            samples = [tuple(x[k] for x in inputs) for k in range(n_samples)]
     params = list(model.parameters()) if model is not None else []
 
     q = _start(plant, trajectory, ctrl, reset)
+    qd_m = measure_velocity().tolist() if measure_velocity is not None else None
 
     hist = History.for_joints(n)
     inv_n = 1.0 / n_samples
@@ -243,7 +259,7 @@ def run(
             tr_q, tr_ff, tr_fb, tr_v = [], [], [], []
         for k in range(n_samples):
             qdk = qd_list[k]
-            v_fb = ctrl.feedback_voltage(qdk, vd_list[k], q)
+            v_fb = ctrl.feedback_voltage(qdk, vd_list[k], q, qd_m)
             if model is None:
                 v_ff = zeros
             elif use_fast:
@@ -275,6 +291,8 @@ def run(
                 hist.stopped = f"non-finite voltage at repetition {rep}, step {k}: {v}"
                 break
             q = step_list(v) if step_list is not None else plant.step(torch.tensor(v)).tolist()
+            if measure_velocity is not None:
+                qd_m = measure_velocity().tolist()
             if not all(
                 math.isfinite(a) and abs(a - b) < DIVERGENCE_ERROR
                 for a, b in zip(q, qd_list[(k + 1) % n_samples], strict=True)
@@ -282,6 +300,10 @@ def run(
                 hist.stopped = f"diverged at repetition {rep}, step {k}: q = {q}"
                 break
         if hist.stopped is not None:
+            break
+        if params and not all(torch.isfinite(p).all() for p in params):
+            # Not recorded: the history ends with the last repetition whose weights are good.
+            hist.stopped = f"non-finite weights after repetition {rep}"
             break
         mse = [x * inv_n for x in se]
         row = (mse, [x * inv_n for x in sff], [x * inv_n for x in sfb], [x * inv_n for x in stot])
@@ -297,12 +319,8 @@ def run(
                 "v_fb": torch.tensor(tr_fb, dtype=torch.float64),
                 "v": torch.tensor(tr_v, dtype=torch.float64),
             }
-        if params and not all(torch.isfinite(p).all() for p in params):
-            hist.stopped = f"non-finite weights after repetition {rep}"
         if writer is not None:
             _log(writer, rep, model, *row)
         if progress is not None:
             progress(1)
-        if hist.stopped is not None:
-            break
     return hist

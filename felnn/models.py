@@ -44,10 +44,23 @@ class Table1Basis:
         return f"Table1Basis(sign_width={self.sign_width})"
 
 
-def _check_inputs(n: int, *xs: torch.Tensor) -> None:
+def _check_inputs(n: int, *xs: torch.Tensor, dtype: torch.dtype | None = None) -> None:
+    """Shapes (..., n); floating point; and, given the model's ``dtype``, no more precise
+    than it: a float64 input to a float32 model would lose digits silently, so it is
+    refused (convert it, or make the model in float64). Less precise inputs are
+    converted exactly."""
     for name, x in zip(("q_d", "qd_d", "qdd_d"), xs, strict=False):
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if x.shape[-1:] != (n,):
             raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+        if dtype is not None and torch.finfo(x.dtype).bits > torch.finfo(dtype).bits:
+            raise TypeError(
+                f"{name} is {x.dtype} but the model's weights are {dtype}; convert the input "
+                f"(x.to({dtype})) or make the model with dtype={x.dtype}"
+            )
 
 
 class BasisInverseDynamics(nn.Module):
@@ -76,8 +89,8 @@ class BasisInverseDynamics(nn.Module):
 
     def features(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Subsystem outputs per joint, shapes (..., sizes[j]), in the weights' dtype."""
-        _check_inputs(self.n_joints, q_d, qd_d, qdd_d)
         dtype = self.weights[0].dtype
+        _check_inputs(self.n_joints, q_d, qd_d, qdd_d, dtype=dtype)
         return tuple(f.to(dtype) for f in self.basis(q_d.to(dtype), qd_d.to(dtype), qdd_d.to(dtype)))
 
     def forward_features(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -196,8 +209,8 @@ class MLPInverseDynamics(nn.Module):
 
     def encode(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
         """The network input, shape (..., 4n) or (..., 3n)."""
-        _check_inputs(self.n_joints, q_d, qd_d, qdd_d)
         dtype = self.hidden.weight.dtype
+        _check_inputs(self.n_joints, q_d, qd_d, qdd_d, dtype=dtype)
         q_d, qd_d, qdd_d = (x.to(dtype) for x in (q_d, qd_d, qdd_d))
         parts = [torch.sin(q_d), torch.cos(q_d)] if self.encoding == "sincos" else [q_d]
         parts += [qd_d / self.velocity_scale, qdd_d / self.acceleration_scale]

@@ -73,10 +73,18 @@ def _check_per_param(name: str, values, params: Sequence[torch.Tensor]) -> None:
             raise ValueError(f"Invalid {name}[{i}]: {t.tolist()!r} (all must be positive)")
 
 
-def _as_tensors(values):
-    if values is None or isinstance(values, (int, float)):
+def _as_tensors(values, name: str = "tau"):
+    """A float as it is, or one tensor per parameter; anything else is a ValueError."""
+    if values is None or (isinstance(values, (int, float)) and not isinstance(values, bool)):
         return values
-    return [torch.as_tensor(t) for t in values]
+    if isinstance(values, (str, bytes, bool)) or not hasattr(values, "__iter__"):
+        raise ValueError(f"Invalid {name}: {values!r} (must be a positive number or one tensor per parameter)")
+    try:
+        return [torch.as_tensor(t) for t in values]
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(
+            f"Invalid {name}: {values!r} (must be a positive number or one tensor per parameter)"
+        ) from None
 
 
 class FELOptimizer(Optimizer):
@@ -102,12 +110,12 @@ class FELOptimizer(Optimizer):
 
     def __init__(self, params: Iterable, tau=1000.0, dt: float = 0.01, scales=None) -> None:
         _positive("control period dt", dt)
-        super().__init__(params, {"tau": _as_tensors(tau), "dt": float(dt), "scales": _as_tensors(scales)})
+        super().__init__(params, {"tau": _as_tensors(tau), "dt": float(dt), "scales": _as_tensors(scales, "scales")})
 
     def add_param_group(self, param_group: dict) -> None:
         for key in ("tau", "scales"):
             if key in param_group:
-                param_group[key] = _as_tensors(param_group[key])
+                param_group[key] = _as_tensors(param_group[key], key)
         super().add_param_group(param_group)
         self._check_group(self.param_groups[-1])
 
@@ -259,21 +267,25 @@ class NLMSOptimizer(FELOptimizer):
     needs_features = True
 
     def __init__(self, params: Iterable, mu: float = 0.02, eps: float = 1.0, dt: float = 0.01, scales=None):
-        Optimizer.__init__(self, params, {"tau": 1.0, "dt": dt, "scales": _as_tensors(scales), "mu": mu, "eps": eps})
+        _positive("control period dt", dt)
+        defaults = {"tau": 1.0, "dt": dt, "scales": _as_tensors(scales, "scales"), "mu": mu, "eps": eps}
+        Optimizer.__init__(self, params, defaults)
 
     def _check_group(self, group: dict) -> None:
         super()._check_group(group)
         _positive("step size mu", group["mu"])
         eps = group["eps"]
-        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
+        if isinstance(eps, bool) or not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
             raise ValueError(f"Invalid regularizer eps: {eps!r} (must be non-negative)")
 
     def _update(self, p, grad, f, group, i) -> None:
         s2 = self._scale_sq(p, group, i)
-        energy = f.dot(f) if s2 is None else f.dot(f / s2)
+        energy = (f.dot(f) if s2 is None else f.dot(f / s2)).item()
+        if group["eps"] + energy == 0.0:
+            return  # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0
         if s2 is not None:
             grad = grad.div(s2)
-        p.add_(grad, alpha=-group["mu"] / (group["eps"] + energy.item()))
+        p.add_(grad, alpha=-group["mu"] / (group["eps"] + energy))
 
 
 class RLSOptimizer(FELOptimizer):
@@ -318,18 +330,23 @@ class RLSOptimizer(FELOptimizer):
         dt: float = 0.01,
         scales=None,
     ):
+        _positive("control period dt", dt)
+        if not isinstance(regularized, bool):
+            raise ValueError(f"Invalid regularized: {regularized!r} (must be True or False)")
         defaults = {
-            "tau": 1.0, "dt": dt, "scales": _as_tensors(scales),
-            "forgetting": forgetting, "delta": delta, "regularized": bool(regularized),
+            "tau": 1.0, "dt": dt, "scales": _as_tensors(scales, "scales"),
+            "forgetting": forgetting, "delta": delta, "regularized": regularized,
         }  # fmt: skip
         Optimizer.__init__(self, params, defaults)
 
     def _check_group(self, group: dict) -> None:
         super()._check_group(group)
         lam = group["forgetting"]
-        if not (isinstance(lam, (int, float)) and 0 < lam <= 1):
+        if isinstance(lam, bool) or not (isinstance(lam, (int, float)) and 0 < lam <= 1):
             raise ValueError(f"Invalid forgetting factor: {lam!r} (must be in (0, 1])")
         _positive("prior covariance delta", group["delta"])
+        if not isinstance(group["regularized"], bool):
+            raise ValueError(f"Invalid regularized: {group['regularized']!r} (must be True or False)")
 
     def _information(self, p, group) -> torch.Tensor:
         state = self.state[p]

@@ -39,14 +39,16 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
-import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
 import torch
+
+from felnn import storage
+from felnn.storage import sha256_file
 
 __all__ = ["KINDS", "SymbolicBasis", "derive", "lumped_parameters", "symbolic_basis"]
 
@@ -655,9 +657,19 @@ def _render(derivation: Derivation, key: str) -> str:
     )  # fmt: skip
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("FELNN_CACHE")
-    return Path(root) if root else Path(tempfile.gettempdir()) / "felnn_cache"
+def _cached_module(folder: Path, stem: str) -> Path | None:
+    """The generated module ``<stem>.<content sha256>.py`` whose bytes match its name.
+
+    A file whose content no longer matches the hash in its name (damaged, or edited by
+    someone else) is never imported: it is removed, with a warning.
+    """
+    for path in sorted(folder.glob(f"{stem}.*.py")):
+        expected = path.name[len(stem) + 1 : -3]
+        if sha256_file(path) == expected:
+            return path
+        warnings.warn(f"generated module {path} does not match its content hash; deriving it again", stacklevel=3)
+        path.unlink(missing_ok=True)
+    return None
 
 
 def _description_key(chain, gravity: float, structural: bool, form: tuple[str, bool, str]) -> str:
@@ -815,8 +827,10 @@ def symbolic_basis(
         eliminate: ``"sin"`` or ``"cos"``, the square the trig reduction removes
             (default: ``"cos"`` for ``"compact"``, else ``"sin"``; see :func:`derive`).
         sign_width: Width of the smooth Coulomb sign (rad/s).
-        cache_dir: Where generated modules live; default ``$FELNN_CACHE`` or the
-            system temp folder.
+        cache_dir: Where generated modules live; default the per-user cache
+            (``$FELNN_CACHE``, else ``~/.cache/felnn``; see :func:`felnn.storage.cache_dir`).
+            Each module is named by the hash of its content and checked against it
+            before it is imported.
         regenerate: Derive again even if a cached module exists.
     """
     if not sign_width > 0:
@@ -826,16 +840,16 @@ def symbolic_basis(
         raise ValueError(f"expected a Chain or a plant with a .chain, got {type(chain).__name__}")
     form = _form(merge, angle_sums, eliminate)
     key = _description_key(chain, gravity, structural, form)
-    folder = Path(cache_dir) if cache_dir is not None else _cache_dir()
-    path = folder / f"basis_{chain.dof}dof_{key}.py"
+    folder = Path(cache_dir) if cache_dir is not None else storage.cache_dir("basis")
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = f"basis_{chain.dof}dof_{key}"
+    path = None if regenerate else _cached_module(folder, stem)
     seconds = 0.0
-    if regenerate or not path.exists():
+    if path is None:
         derivation = derive(chain, gravity, structural, *form)
         seconds = derivation.seconds
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(_render(derivation, key))
-        tmp.replace(path)
+        text = _render(derivation, key).encode("utf-8")
+        path = storage.atomic_write_bytes(folder / f"{stem}.{hashlib.sha256(text).hexdigest()}.py", text)
     spec = importlib.util.spec_from_file_location(f"felnn_generated_{key}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

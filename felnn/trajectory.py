@@ -101,11 +101,19 @@ class Trajectory:
             duration: Length (s); the sample at ``duration`` is the next repetition's first.
             dt: Sample period (s).
         """
+        for name, v in (("duration", duration), ("dt", dt)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"{name} must be a number (s), got {v!r}")
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration must be positive, got {duration!r}")
         if not (math.isfinite(dt) and 0 < dt <= duration):
             raise ValueError(f"dt must be in (0, duration], got {dt!r}")
         n = round(duration / dt)
+        if abs(n * dt - duration) > 1e-6 * dt:
+            raise ValueError(
+                f"duration={duration!r} s must be a whole number of samples dt={dt!r} s "
+                f"(nearest: {n * dt!r} or {(n + 1) * dt!r} s)"
+            )
         t = (torch.arange(n, dtype=torch.float64) * dt).requires_grad_(True)
         out = fn(t)
         if isinstance(out, tuple):

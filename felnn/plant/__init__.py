@@ -5,6 +5,6 @@ computed-torque baseline and reports read ``inverse_dynamics`` or ``true_weights
 """
 
 from felnn.plant.params import LinkParams, MotorParams, Puma260Params
-from felnn.plant.puma import PAPER_PAYLOAD, PumaPlant
+from felnn.plant.puma import MAX_JOINT_SPEED, MAX_PAYLOAD, PAPER_PAYLOAD, PumaPlant
 
-__all__ = ["PAPER_PAYLOAD", "LinkParams", "MotorParams", "Puma260Params", "PumaPlant"]
+__all__ = ["MAX_JOINT_SPEED", "MAX_PAYLOAD", "PAPER_PAYLOAD", "LinkParams", "MotorParams", "Puma260Params", "PumaPlant"]

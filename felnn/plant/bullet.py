@@ -7,18 +7,15 @@ file, explicit gravity and time step, no file caching.
 
 from __future__ import annotations
 
-import tempfile
 from functools import partial
-from pathlib import Path
 
 import pybullet
 from pybullet_utils import bullet_client
 
 from felnn.plant.urdf import write_urdf
+from felnn.storage import cache_dir
 
 __all__ = ["BulletSim"]
-
-_URDF_DIR = Path(tempfile.gettempdir()) / "felnn-urdf"
 
 
 class BulletSim:
@@ -38,7 +35,7 @@ class BulletSim:
         )
         c.setTimeStep(dt)
         c.setGravity(0.0, 0.0, -gravity)
-        path = write_urdf(urdf_text, _URDF_DIR)
+        path = write_urdf(urdf_text, cache_dir("urdf"))
         self.body = c.loadURDF(str(path), useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
         n_joints = c.getNumJoints(self.body)
         self.movable = [j for j in range(n_joints) if c.getJointInfo(self.body, j)[2] == pybullet.JOINT_REVOLUTE]

@@ -27,10 +27,26 @@ from felnn.plant.params import Puma260Params
 from felnn.plant.table1_weights import table1_true_weights
 from felnn.plant.urdf import chain_to_urdf
 
-__all__ = ["PumaPlant"]
+__all__ = ["MAX_JOINT_SPEED", "MAX_PAYLOAD", "PAPER_PAYLOAD", "PumaPlant"]
 
 #: The payload of the paper's Experiment IV (kg).
 PAPER_PAYLOAD = 0.315
+
+#: The largest payload the plant accepts (kg): twice the PUMA 260's rated 1 kg. More
+#: is not a load this arm can carry, and is refused rather than simulated.
+MAX_PAYLOAD = 2.0
+
+#: The largest joint speed a state may have (rad/s): about three times the no-load
+#: speed of the fastest joint (12 V over the back-EMF constant, through the gear).
+MAX_JOINT_SPEED = 50.0
+
+
+def _positive_number(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return float(value)
 
 
 def _as_vector(name: str, value, n: int) -> list[float]:
@@ -80,19 +96,19 @@ class PumaPlant:
         encoder_resolution: float | None = None,
         dof: int = 3,
     ) -> None:
-        if dof not in (3, 6):
-            raise ValueError(f"dof must be 3 or 6, got dof={dof!r}")
+        if isinstance(dof, bool) or not isinstance(dof, int) or dof not in (3, 6):
+            raise ValueError(f"dof must be the integer 3 or 6, got dof={dof!r}")
+        if params is not None and not isinstance(params, Puma260Params):
+            raise TypeError(f"params must be a Puma260Params, got {type(params).__name__}")
         self.params = params if params is not None else Puma260Params()
         self._dof = dof
-        if not (math.isfinite(physics_dt) and physics_dt > 0):
-            raise ValueError(f"physics_dt must be positive, got {physics_dt!r}")
-        if not (math.isfinite(control_dt) and control_dt > 0):
-            raise ValueError(f"control_dt must be positive, got {control_dt!r}")
+        physics_dt = _positive_number("physics_dt", physics_dt)
+        control_dt = _positive_number("control_dt", control_dt)
         n_sub = round(control_dt / physics_dt)
         if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
             raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
-        if encoder_resolution is not None and not (encoder_resolution > 0 and math.isfinite(encoder_resolution)):
-            raise ValueError(f"encoder_resolution must be positive, got {encoder_resolution!r}")
+        if encoder_resolution is not None:
+            encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt = float(physics_dt)
         self.control_dt = float(control_dt)
         self.encoder_resolution = encoder_resolution
@@ -147,11 +163,22 @@ class PumaPlant:
         n = self._dof
         qv = [0.0] * n if q is None else _as_vector("q", q, n)
         qdv = [0.0] * n if qd is None else _as_vector("qd", qd, n)
+        self._check_state(qv, qdv)
         self._sim.reset_joints(qv, qdv)
         self._states = None
         self._steps = 0
         self._last_list = [0.0] * n
         return torch.tensor(self._quantize(qv), dtype=torch.float64)
+
+    def _check_state(self, q: list[float], qd: list[float]) -> None:
+        # The simulation has no joint stops, so a state past a limit would be simulated
+        # as if the arm could go there: refused, as is a speed no motor can reach.
+        for j, (a, (lo, hi)) in enumerate(zip(q, self._limits, strict=True)):
+            if not lo <= a <= hi:
+                raise ValueError(f"q[{j}]={a!r} rad is outside joint {j + 1}'s limits [{lo:.4g}, {hi:.4g}] rad")
+        for j, w in enumerate(qd):
+            if abs(w) > MAX_JOINT_SPEED:
+                raise ValueError(f"qd[{j}]={w!r} rad/s exceeds the maximum joint speed {MAX_JOINT_SPEED} rad/s")
 
     def _read_states(self):
         # The read that ended the last control period is still current.
@@ -164,6 +191,11 @@ class PumaPlant:
             torch.tensor([s[0] for s in states], dtype=torch.float64),
             torch.tensor([s[1] for s in states], dtype=torch.float64),
         )
+
+    def measure_velocity(self) -> torch.Tensor:
+        """The measured joint velocities now (rad/s), shape (dof,): the simulator's own,
+        as a tachometer gives them (for ``PDController(velocity="true")``)."""
+        return torch.tensor([s[1] for s in self._read_states()], dtype=torch.float64)
 
     def measure(self) -> torch.Tensor:
         """The measured joint angles now (rad), after encoder quantization, shape (dof,)."""
@@ -293,8 +325,10 @@ class PumaPlant:
     # ------------------------------------------------------------------ payload
     def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
         """Attach a point mass (kg) at the hand, while running. Replaces any payload."""
-        if not (math.isfinite(mass) and mass >= 0.0):
-            raise ValueError(f"payload mass must be finite and non-negative, got {mass!r}")
+        if isinstance(mass, bool) or not isinstance(mass, (int, float)):
+            raise TypeError(f"payload mass must be a number (kg), got {mass!r}")
+        if not (math.isfinite(mass) and 0.0 <= mass <= MAX_PAYLOAD):
+            raise ValueError(f"payload mass must be between 0 and MAX_PAYLOAD={MAX_PAYLOAD} kg, got {mass!r}")
         q, qd = self.state()
         self.payload = float(mass)
         self._chain = puma260_chain(self.params, self.payload, self._dof)

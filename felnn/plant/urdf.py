@@ -6,6 +6,7 @@ import hashlib
 from pathlib import Path
 
 from felnn.plant.chain import Chain
+from felnn.storage import atomic_write_bytes
 
 __all__ = ["chain_to_urdf", "write_urdf"]
 
@@ -88,11 +89,12 @@ def write_urdf(text: str, directory: Path) -> Path:
     PyBullet caches files by name (REFERENCE pitfall 10), so equal text means an equal
     file and different text can never hit a stale cache entry.
     """
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = Path(directory) / f"puma_{digest}.urdf"
-    if not path.exists():
+    data = text.encode()
+    digest = hashlib.sha256(data).hexdigest()
+    path = Path(directory) / f"puma_{digest[:16]}.urdf"
+    # A file is used only if its bytes are the expected ones: a damaged or altered
+    # file is rewritten, never loaded.
+    if not (path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == digest):
         directory.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
+        atomic_write_bytes(path, data)
     return path

@@ -1,0 +1,360 @@
+"""The experiment configuration: one dataclass, the paper's presets and Table 2.
+
+Every field is validated when a config is made (:class:`InvalidConfigError` names the
+field and its value), values given as text (the command line's ``--set``) are parsed
+against the field's type by :meth:`ExperimentConfig.parse_value`, and
+:meth:`ExperimentConfig.identity` is what a checkpoint must match to be resumed: paths
+and output switches are not part of it, so a moved run folder still resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import typing
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+__all__ = [
+    "CONFIG_RULES",
+    "IDENTITY_EXCLUDED",
+    "MAX_PAYLOAD",
+    "PRESETS",
+    "TABLE2_TAU",
+    "TRAJECTORIES",
+    "ConfigMismatchError",
+    "ExperimentConfig",
+    "InvalidConfigError",
+    "check_run_name",
+]
+
+#: Table 2 of the paper: time constants (s) per subsystem, joints 1-3.
+TABLE2_TAU = (
+    (1000.0,) * 3 + (3000.0,) * 4 + (700.0,) * 4 + (1000.0,) + (2000.0,) * 3 + (700.0,) * 2,
+    (1000.0,) * 12 + (700.0,) + (100.0,) * 3,
+    (1000.0,) * 2 + (2000.0,) + (1000.0,) * 4 + (700.0,) + (500.0,) * 2,
+)
+
+#: Trajectory names a config can use (the functions live in :mod:`felnn.trajectory`).
+TRAJECTORIES = ("training", "test", "exciting")
+
+#: Learning rules a config can name: the FEL family (:data:`felnn.RULES`), plus Adam fed
+#: with the same feedback-voltage gradient (a documented variant, not the paper's rule).
+CONFIG_RULES = ("paper", "normalized", "nlms", "rls", "adam")
+
+_MODELS = ("basis", "mlp")
+_VELOCITY_SOURCES = ("difference", "true")
+
+#: The largest payload a config accepts (kg); the plant's own limit
+#: (:data:`felnn.plant.MAX_PAYLOAD`) is the same number.
+MAX_PAYLOAD = 2.0
+
+#: Fields that do not change a run's numbers: where it is written and what is drawn.
+IDENTITY_EXCLUDED = frozenset({"name", "logdir", "figures", "checkpoint_every"})
+
+#: The paper's experiments (section 4).
+PRESETS = {
+    "exp1": {"name": "exp1", "kp": 60.0, "kd": 1.2, "tau": 1000.0},
+    "exp2": {"name": "exp2", "kp": 60.0, "kd": 1.2, "tau": "table2"},
+    "exp3": {"name": "exp3", "kp": 20.0, "kd": 0.4, "tau": "table2"},
+    "exp4": {"name": "exp4", "kp": 60.0, "kd": 1.2, "tau": "table2", "payload_at": 150},
+}
+
+
+class InvalidConfigError(ValueError, TypeError):
+    """A config field has a wrong value or type; the message names the field and value.
+
+    It is both a ``ValueError`` and a ``TypeError``, so either ``except`` catches it.
+    """
+
+
+class ConfigMismatchError(ValueError):
+    """A checkpoint was written by a config that differs in fields that define the run.
+
+    Attributes:
+        differences: Field name -> (value in the checkpoint, value now).
+    """
+
+    def __init__(self, path, differences: dict[str, tuple]) -> None:
+        self.path = Path(path)
+        self.differences = differences
+        listed = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, (a, b) in sorted(differences.items()))
+        super().__init__(
+            f"{self.path} was written by a different config ({listed}); "
+            "start over with --no-resume (resume=False in Python), or use the same settings"
+        )
+
+
+def check_run_name(name) -> str:
+    """A run name is one plain folder name: not empty, no path separators, not . or .."""
+    if not isinstance(name, str):
+        raise InvalidConfigError(f"name must be a string, got {name!r}")
+    bad = [c for c in ("/", "\\", "\0") if c in name]
+    if not name or name in (".", "..") or bad or name != name.strip() or len(name) > 200:
+        raise InvalidConfigError(
+            f"name must be a plain folder name (no '/', '\\', not '.' or '..', not empty), got {name!r}"
+        )
+    return name
+
+
+def _number(name: str, value, *, low: float = 0.0, strict: bool = True, high: float | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidConfigError(f"{name} must be a number, got {value!r}")
+    ok = math.isfinite(value) and (value > low if strict else value >= low) and (high is None or value <= high)
+    if not ok:
+        if high is not None:
+            rng = f"in {'(' if strict else '['}{low:g}, {high:g}]"
+        else:
+            rng = "positive" if strict else "non-negative"
+        raise InvalidConfigError(f"{name} must be {rng}, got {value!r}")
+
+
+def _integer(name: str, value, *, low: int = 0, high: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidConfigError(f"{name} must be an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        rng = f">= {low}" + (f" and <= {high}" if high is not None else "")
+        raise InvalidConfigError(f"{name} must be an integer {rng}, got {value!r}")
+
+
+def _choice(name: str, value, choices, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if not isinstance(value, str) or value not in choices:
+        extra = " or None" if allow_none else ""
+        raise InvalidConfigError(f"{name} must be one of {list(choices)}{extra}, got {value!r}")
+
+
+def _boolean(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise InvalidConfigError(f"{name} must be true or false, got {value!r}")
+
+
+@dataclass
+class ExperimentConfig:
+    """One run. Presets: :meth:`preset` ``("exp1" ... "exp4")``.
+
+    Attributes:
+        name: Run name, a plain folder name; outputs go to ``<logdir>/<name>``.
+        kp: Proportional gain (V/rad), >= 0.
+        kd: Derivative gain (V s/rad), >= 0.
+        tau: Learning time constant (s): a positive number, ``"table2"``, or per-joint
+            lists of positive numbers.
+        repetitions: Repetitions of the training pattern (300 = 30 minutes of the 6 s one).
+        payload_at: Repetition before which the payload is attached (0 <= payload_at <
+            repetitions), or None.
+        payload_mass: Payload mass (kg), 0 to :data:`MAX_PAYLOAD`; 0.315 in the paper.
+        model: ``"basis"`` or ``"mlp"``.
+        mlp_hidden: Hidden width of the MLP (> 0).
+        mlp_tau: Time constant for the MLP's parameters (s); tau applies to the basis.
+        rule: Learning rule: ``"paper"`` (Eq. 2 with ``tau``), ``"normalized"`` (one
+            common ``rule_tau`` over RMS-normalized subsystems), ``"nlms"``, ``"rls"``
+            (both over normalized subsystems), or ``"adam"`` (Adam on the feedback-voltage
+            gradient). The scales are the RMS sizes over the desired training trajectory.
+        rule_tau: Common time constant (s) of the ``"normalized"`` rule.
+        nlms_mu: NLMS step size per control period.
+        nlms_eps: NLMS regularizer (units of ||f / s||^2), >= 0.
+        rls_forgetting: RLS forgetting factor per control period, in (0, 1].
+        rls_delta: RLS initial covariance (V^2 per scaled weight^2).
+        rls_regularized: RLS forgets towards its prior (bounded covariance) or plainly.
+        adam_lr: Adam learning rate.
+        seed: Seed for torch and random (MLP initialization), 0 <= seed < 2^63.
+        logdir: Root of the outputs.
+        train: Training trajectory name (``"training"``, ``"exciting"`` or ``"test"``).
+        test: Test trajectory name, evaluated before and after learning; None skips it.
+        checkpoint_every: Repetitions between checkpoints (> 0).
+        physics_dt: Physics step (s).
+        control_dt: Control period (s), an integer multiple of ``physics_dt``.
+        feedback_delay: Feedback delay in control periods (>= 0).
+        velocity: PD velocity source: ``"difference"`` (of the measured angles, as in
+            the paper) or ``"true"`` (the plant's measured joint velocity).
+        figures: Write the PNG figures.
+    """
+
+    name: str = "exp1"
+    kp: float = 60.0
+    kd: float = 1.2
+    tau: float | str | list = 1000.0
+    repetitions: int = 300
+    payload_at: int | None = None
+    payload_mass: float = 0.315
+    model: str = "basis"
+    mlp_hidden: int = 64
+    mlp_tau: float = 10.0
+    rule: str = "paper"
+    rule_tau: float = 3.0
+    nlms_mu: float = 0.03
+    nlms_eps: float = 1.0
+    rls_forgetting: float = 0.9995
+    rls_delta: float = 0.03
+    rls_regularized: bool = True
+    adam_lr: float = 1e-3
+    seed: int = 0
+    logdir: str = "runs"
+    train: str = "training"
+    test: str | None = "test"
+    checkpoint_every: int = 50
+    physics_dt: float = 1e-3
+    control_dt: float = 1e-2
+    feedback_delay: int = 0
+    velocity: str = "difference"
+    figures: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.logdir, os.PathLike):
+            self.logdir = os.fspath(self.logdir)
+        if isinstance(self.tau, tuple):
+            self.tau = [list(row) for row in self.tau]
+        check_run_name(self.name)
+        if not isinstance(self.logdir, str) or not self.logdir or "\0" in self.logdir:
+            raise InvalidConfigError(f"logdir must be a non-empty path, got {self.logdir!r}")
+        _number("kp", self.kp, strict=False)
+        _number("kd", self.kd, strict=False)
+        self._check_tau()
+        _integer("repetitions", self.repetitions, low=1)
+        if self.payload_at is not None:
+            _integer("payload_at", self.payload_at, low=0)
+            if self.payload_at >= self.repetitions:
+                raise InvalidConfigError(
+                    f"payload_at must be below repetitions={self.repetitions} (the payload would never be "
+                    f"attached), got {self.payload_at!r}"
+                )
+        _number("payload_mass", self.payload_mass, strict=False, high=MAX_PAYLOAD)
+        _choice("model", self.model, _MODELS)
+        _integer("mlp_hidden", self.mlp_hidden, low=1, high=1_000_000)
+        for name in ("mlp_tau", "rule_tau", "nlms_mu", "rls_delta", "adam_lr"):
+            _number(name, getattr(self, name))
+        _choice("rule", self.rule, CONFIG_RULES)
+        if self.rule in ("nlms", "rls", "normalized") and self.model != "basis":
+            raise InvalidConfigError(
+                f"rule {self.rule!r} needs the basis model (linear in its weights), got model={self.model!r}"
+            )
+        _number("nlms_eps", self.nlms_eps, strict=False)
+        _number("rls_forgetting", self.rls_forgetting, high=1.0)
+        _boolean("rls_regularized", self.rls_regularized)
+        _integer("seed", self.seed, low=0, high=2**63 - 1)
+        _choice("train", self.train, TRAJECTORIES)
+        _choice("test", self.test, TRAJECTORIES, allow_none=True)
+        _integer("checkpoint_every", self.checkpoint_every, low=1)
+        _number("physics_dt", self.physics_dt)
+        _number("control_dt", self.control_dt)
+        n_sub = round(self.control_dt / self.physics_dt)
+        if n_sub < 1 or abs(n_sub * self.physics_dt - self.control_dt) > 1e-9 * self.control_dt:
+            raise InvalidConfigError(
+                f"control_dt={self.control_dt!r} must be an integer multiple of physics_dt={self.physics_dt!r}"
+            )
+        _integer("feedback_delay", self.feedback_delay, low=0, high=10_000)
+        _choice("velocity", self.velocity, _VELOCITY_SOURCES)
+        _boolean("figures", self.figures)
+
+    def _check_tau(self) -> None:
+        tau = self.tau
+        if isinstance(tau, str):
+            if tau != "table2":
+                raise InvalidConfigError(f"tau must be a positive number, 'table2' or per-joint lists, got {tau!r}")
+            return
+        if isinstance(tau, (int, float)) and not isinstance(tau, bool):
+            _number("tau", tau)
+            return
+        if not isinstance(tau, list) or not tau:
+            raise InvalidConfigError(f"tau must be a positive number, 'table2' or per-joint lists, got {tau!r}")
+        for j, row in enumerate(tau):
+            if not isinstance(row, (list, tuple)) or not row:
+                raise InvalidConfigError(f"tau for joint {j + 1} must be a non-empty list of numbers, got {row!r}")
+            for t in row:
+                if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
+                    raise InvalidConfigError(f"tau for joint {j + 1} must be positive numbers, got tau={tau!r}")
+
+    @classmethod
+    def preset(cls, preset: str, /, **overrides) -> ExperimentConfig:
+        """The paper's experiments (:data:`PRESETS`), with optional overrides
+        (including ``name``, the run's output folder)."""
+        if preset not in PRESETS:
+            raise InvalidConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+        return cls.from_dict({**PRESETS[preset], **overrides})
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ExperimentConfig:
+        """Build from a dict; an unknown key is an error naming it."""
+        if not isinstance(values, dict):
+            raise InvalidConfigError(f"a config is a dict of fields, got {type(values).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(str(k) for k in set(values) - known)
+        if unknown:
+            raise InvalidConfigError(f"unknown config key(s) {unknown}; known keys are {sorted(known)}")
+        return cls(**values)
+
+    @classmethod
+    def parse_value(cls, key: str, text: str):
+        """Parse ``text`` (as given to ``--set key=text``) against the type of field ``key``.
+
+        Booleans take true/false (also yes/no, on/off, 1/0); optional fields take
+        none/null; ``tau`` takes a number, ``table2`` or a JSON list of lists.
+        """
+        hints = typing.get_type_hints(cls)
+        if key not in hints:
+            raise InvalidConfigError(f"unknown config key {key!r}; known keys are {sorted(hints)}")
+        kinds = set(typing.get_args(hints[key])) or {hints[key]}
+        raw = text.strip()
+        if type(None) in kinds and raw.lower() in ("none", "null"):
+            return None
+        if bool in kinds:
+            words = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False}
+            words["0"] = False
+            if raw.lower() not in words:
+                raise InvalidConfigError(f"{key} must be true or false, got {text!r}")
+            return words[raw.lower()]
+        if list in kinds and raw.startswith("["):
+            try:
+                return json.loads(raw)
+            except json.JSONDecodeError:
+                raise InvalidConfigError(f"{key} must be a JSON list, got {text!r}") from None
+        if int in kinds:
+            try:
+                return int(raw)
+            except ValueError:
+                raise InvalidConfigError(f"{key} must be an integer, got {text!r}") from None
+        if float in kinds:
+            try:
+                return float(raw)
+            except ValueError:
+                if str not in kinds:
+                    raise InvalidConfigError(f"{key} must be a number, got {text!r}") from None
+        return text
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def identity(self) -> dict:
+        """The fields that define the run's numbers (all but :data:`IDENTITY_EXCLUDED`)."""
+        return {k: v for k, v in self.to_dict().items() if k not in IDENTITY_EXCLUDED}
+
+    def differences(self, other: dict) -> dict[str, tuple]:
+        """Fields of :meth:`identity` whose value in ``other`` (a saved config) differs:
+        name -> (other's value, this value)."""
+        mine = self.identity()
+        other = {k: v for k, v in dict(other).items() if k not in IDENTITY_EXCLUDED}
+        return {k: (other.get(k), mine.get(k)) for k in sorted(set(mine) | set(other)) if other.get(k) != mine.get(k)}
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.logdir) / self.name
+
+    def tau_for(self, model):
+        """The optimizer's tau argument for ``model``: a float, or one tensor per weight vector."""
+        import torch
+
+        from felnn.models import BasisInverseDynamics
+
+        if not isinstance(model, BasisInverseDynamics):
+            return float(self.mlp_tau)
+        if isinstance(self.tau, (int, float)):
+            return float(self.tau)
+        rows = TABLE2_TAU if self.tau == "table2" else self.tau
+        if [len(r) for r in rows] != list(model.sizes):
+            raise InvalidConfigError(
+                f"tau has {[len(r) for r in rows]} entries per joint, the model has {list(model.sizes)}"
+            )
+        return [torch.tensor([float(t) for t in r], dtype=torch.float64) for r in rows]
