@@ -23,7 +23,6 @@ are the best of several repeats; ratios are to pinocchio, or to PyBullet without
 """
 
 import argparse
-import json
 import platform
 import time
 
@@ -32,6 +31,7 @@ import torch
 from felnn.plant import PumaPlant
 from felnn.plant.chain import puma260_chain
 from felnn.plant.rne import rne
+from felnn.storage import atomic_write_json
 from felnn.symbolic import symbolic_basis
 
 ap = argparse.ArgumentParser()
@@ -194,6 +194,5 @@ for r in rows:
     print(f"| {r['method']} | {r['device']} | {r['dtype']} | {r['states']} | {r['us_per_state']:.3g} "
           f"| {r['call_ms']:.3g} | {ratio:.3g} |")  # fmt: skip
 if args.json:
-    with open(args.json, "w") as fh:
-        json.dump({"reference": reference, "rows": rows, "devices": devices}, fh, indent=1)
+    atomic_write_json(args.json, {"reference": reference, "rows": rows, "devices": devices})
 plant.close()

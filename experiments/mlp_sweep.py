@@ -14,6 +14,7 @@ import torch
 
 import felnn
 from felnn.experiments import ExperimentConfig, evaluate
+from felnn.storage import atomic_write_text
 
 #: name -> (MLP keyword arguments, optimizer factory)
 VARIANTS = {
@@ -72,5 +73,5 @@ for r in rows:
     cells = " | ".join(f"{r[f'rep{m}']:.3g}" if f"rep{m}" in r else "-" for m in marks)
     test_cell = f"{r['test']:.3g}" if "test" in r else f"stopped: {r['stopped']}"
     lines.append(f"| {r['variant']} | {cells} | {test_cell} |")
-(out / f"mlp_sweep_kp{kp:g}.md").write_text("\n".join(lines) + "\n")
+atomic_write_text(out / f"mlp_sweep_kp{kp:g}.md", "\n".join(lines) + "\n")
 print("\n".join(lines))

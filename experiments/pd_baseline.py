@@ -5,11 +5,11 @@ calibration): RMS error per joint and a desired-vs-realized plot like Fig. 8a.
 """
 
 import argparse
-import json
 from pathlib import Path
 
 import felnn
 from felnn.figures import trajectory_figure
+from felnn.storage import atomic_write_json
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--out", default="runs/pd_baseline")
@@ -44,5 +44,5 @@ trajectory_figure(
     out / "pd_baseline.png",
     labels=("(a) Kp = 60, Kd = 1.2", "(b) Kp = 20, Kd = 0.4"),
 )
-(out / "results.json").write_text(json.dumps(results, indent=1))
+atomic_write_json(out / "results.json", results)
 print(f"wrote {out / 'pd_baseline.png'} and {out / 'results.json'}")

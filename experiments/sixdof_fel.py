@@ -30,6 +30,7 @@ import felnn
 from felnn.experiments import ExperimentConfig
 from felnn.figures import _save, plt
 from felnn.plant.chain import puma260_chain
+from felnn.storage import atomic_write_json, atomic_write_text
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--repetitions", type=int, default=30)
@@ -114,7 +115,7 @@ ax.set_ylabel("MSE / PD alone, mean over the 6 joints")
 ax.set_title(f"6-DOF FEL, {sum(basis.sizes)} generated subsystems")
 ax.legend()
 _save(fig, out / "sixdof_learning.png")
-(out / "results.json").write_text(json.dumps(results, indent=1))
+atomic_write_json(out / "results.json", results)
 
 lines = ["| joint | PD MSE (rad²) | " + " | ".join(f"{r}: MSE after / ratio | {r}: test ratio" for r in results["rules"]) + " |",
          "|---|---|" + "---|---|" * len(results["rules"])]  # fmt: skip
@@ -123,5 +124,5 @@ for j in range(6):
     for r in results["rules"].values():
         cells.append(f"{r['mse_last'][j]:.3g} / {r['ratio_to_pd'][j]:.0f}x | {r['test_ratio_to_pd'][j]:.0f}x")
     lines.append(f"| {j + 1} | {results['pd_train_mse'][j]:.3g} | " + " | ".join(cells) + " |")
-(out / "sixdof.md").write_text("\n".join(lines) + "\n")
+atomic_write_text(out / "sixdof.md", "\n".join(lines) + "\n")
 print("\n".join(lines))

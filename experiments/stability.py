@@ -14,6 +14,7 @@ from pathlib import Path
 
 import felnn
 from felnn.experiments import ExperimentConfig
+from felnn.storage import atomic_write_json, atomic_write_text
 
 #: name -> (rule, swept key, values, fixed settings). The paper's rule is swept with one
 #: common tau for all weights (Table 2's are 100-3000 s).
@@ -60,6 +61,6 @@ for r in rows:
     outcome = "stable" if r["stable"] else f"stopped in repetition {r['repetitions_done'] + 1}"
     last = "-" if r["last_mse_over_pd"] is None else f"{r['last_mse_over_pd']:.3g}"
     lines.append(f"| {r['condition']} | {r['rule']} | {r['setting']} | {outcome} | {last} |")
-(out / "stability.md").write_text("\n".join(lines) + "\n")
-(out / "stability.json").write_text(json.dumps(rows, indent=1))
+atomic_write_text(out / "stability.md", "\n".join(lines) + "\n")
+atomic_write_json(out / "stability.json", rows)
 print("\n".join(lines))

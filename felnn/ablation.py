@@ -97,6 +97,9 @@ class AblationConfig:
 
     def __post_init__(self) -> None:
         self.learners, self.conditions, self.speeds = tuple(self.learners), tuple(self.conditions), tuple(self.speeds)
+        for name in ("learners", "conditions", "speeds"):
+            if not getattr(self, name):
+                raise ValueError(f"{name} must name at least one, got {getattr(self, name)!r}")
         for name in self.learners:
             if name not in LEARNERS:
                 raise ValueError(f"unknown learner {name!r}; choose from {list(LEARNERS)}")

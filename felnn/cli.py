@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from felnn.ablation import CONDITIONS, LEARNERS, AblationConfig, run_ablation
+from felnn.config import ConfigMismatchError, InvalidConfigError
 from felnn.experiments import CONFIG_RULES, ExperimentConfig, RunInterrupted, run_experiment
 from felnn.storage import CorruptFileError, RunLockedError, finite_json
 
@@ -93,7 +94,10 @@ def _ablate(args) -> int:
     overrides = _given(
         args, ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
     )
-    config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
+    try:
+        config = AblationConfig.quick(**overrides) if args.quick else AblationConfig(**overrides)
+    except (ValueError, TypeError) as e:
+        raise _BadInput(str(e)) from e
     try:
         summary = run_ablation(config, use_cache=not args.no_cache, progress=not args.quiet)
     except KeyboardInterrupt:
@@ -108,11 +112,14 @@ def _ablate(args) -> int:
 def _run(args) -> int:
     overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
                               "payload_at", "checkpoint_every"))  # fmt: skip
-    for key, text in args.set:
-        overrides[key] = ExperimentConfig.parse_value(key, text)
-    if args.no_figures:
-        overrides["figures"] = False
-    config = ExperimentConfig.preset(args.preset, **overrides)
+    try:
+        for key, text in args.set:
+            overrides[key] = ExperimentConfig.parse_value(key, text)
+        if args.no_figures:
+            overrides["figures"] = False
+        config = ExperimentConfig.preset(args.preset, **overrides)
+    except (ValueError, TypeError) as e:
+        raise _BadInput(str(e)) from e
     try:
         res = run_experiment(config, resume=not args.no_resume, progress=not args.quiet)
     except RunInterrupted as e:
@@ -140,8 +147,16 @@ def _run(args) -> int:
     return 0
 
 
-#: Expected failures -> exit code: bad input 2; an unusable file or folder 1.
-_EXIT_CODES = ((ValueError, 2), (TypeError, 2), (CorruptFileError, 1), (RunLockedError, 1), (OSError, 1))
+class _BadInput(ValueError):
+    """A command-line value that no config accepts."""
+
+
+#: Expected failures -> exit code: bad input 2; an unusable file or folder, or a busy
+#: one, 1. Anything else is unexpected (exit 1, reported as such).
+_EXIT_CODES = (
+    (_BadInput, 2), (InvalidConfigError, 2), (ConfigMismatchError, 2),
+    (CorruptFileError, 1), (RunLockedError, 1), (OSError, 1),
+)  # fmt: skip
 
 
 def main(argv=None) -> int:

@@ -13,9 +13,14 @@ import dataclasses
 import json
 import math
 import os
+import re
 import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+# The config is harness-side: it may know the plant's limits (the learner may not).
+from felnn.control import MAX_GAIN
+from felnn.plant.puma import MAX_CONTROL_DT, MAX_PAYLOAD, MAX_SUBSTEPS
 
 __all__ = [
     "CONFIG_RULES",
@@ -47,9 +52,10 @@ CONFIG_RULES = ("paper", "normalized", "nlms", "rls", "adam")
 _MODELS = ("basis", "mlp")
 _VELOCITY_SOURCES = ("difference", "true")
 
-#: The largest payload a config accepts (kg); the plant's own limit
-#: (:data:`felnn.plant.MAX_PAYLOAD`) is the same number.
-MAX_PAYLOAD = 2.0
+#: Duration (s) of each named pattern (:mod:`felnn.trajectory`; a test keeps them
+#: equal): the control period must divide it.
+PATTERN_PERIODS = {"training": 6.0, "test": 6.0, "exciting": 6.0}
+
 
 #: Fields that do not change a run's numbers: where it is written and what is drawn.
 IDENTITY_EXCLUDED = frozenset({"name", "logdir", "figures", "checkpoint_every"})
@@ -205,13 +211,13 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         if isinstance(self.logdir, os.PathLike):
             self.logdir = os.fspath(self.logdir)
-        if isinstance(self.tau, tuple):
+        if isinstance(self.tau, tuple) and all(isinstance(row, (list, tuple)) for row in self.tau):
             self.tau = [list(row) for row in self.tau]
         check_run_name(self.name)
         if not isinstance(self.logdir, str) or not self.logdir or "\0" in self.logdir:
             raise InvalidConfigError(f"logdir must be a non-empty path, got {self.logdir!r}")
-        _number("kp", self.kp, strict=False)
-        _number("kd", self.kd, strict=False)
+        _number("kp", self.kp, strict=False, high=MAX_GAIN)
+        _number("kd", self.kd, strict=False, high=MAX_GAIN)
         self._check_tau()
         _integer("repetitions", self.repetitions, low=1)
         if self.payload_at is not None:
@@ -245,6 +251,17 @@ class ExperimentConfig:
             raise InvalidConfigError(
                 f"control_dt={self.control_dt!r} must be an integer multiple of physics_dt={self.physics_dt!r}"
             )
+        if n_sub > MAX_SUBSTEPS or self.control_dt > MAX_CONTROL_DT:
+            raise InvalidConfigError(
+                f"control_dt={self.control_dt!r} / physics_dt={self.physics_dt!r} gives {n_sub} physics steps per "
+                f"control period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
+            )
+        for name in (self.train, self.test):
+            period = PATTERN_PERIODS.get(name)
+            if period is not None and abs(round(period / self.control_dt) * self.control_dt - period) > 1e-6 * period:
+                raise InvalidConfigError(
+                    f"control_dt={self.control_dt!r} must divide the {period:g} s of the {name!r} pattern"
+                )
         _integer("feedback_delay", self.feedback_delay, low=0, high=10_000)
         _choice("velocity", self.velocity, _VELOCITY_SOURCES)
         _boolean("figures", self.figures)
@@ -262,10 +279,15 @@ class ExperimentConfig:
             raise InvalidConfigError(f"tau must be a positive number, 'table2' or per-joint lists, got {tau!r}")
         for j, row in enumerate(tau):
             if not isinstance(row, (list, tuple)) or not row:
-                raise InvalidConfigError(f"tau for joint {j + 1} must be a non-empty list of numbers, got {row!r}")
+                raise InvalidConfigError(f"tau for joint {j + 1} must be a non-empty list of numbers, got tau={tau!r}")
             for t in row:
                 if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
                     raise InvalidConfigError(f"tau for joint {j + 1} must be positive numbers, got tau={tau!r}")
+        if self.model == "basis" and [len(r) for r in tau] != [len(r) for r in TABLE2_TAU]:
+            raise InvalidConfigError(
+                f"tau has {[len(r) for r in tau]} entries per joint, the basis model has "
+                f"{[len(r) for r in TABLE2_TAU]} (Table 1), got tau={tau!r}"
+            )
 
     @classmethod
     def preset(cls, preset: str, /, **overrides) -> ExperimentConfig:
@@ -312,16 +334,14 @@ class ExperimentConfig:
             except json.JSONDecodeError:
                 raise InvalidConfigError(f"{key} must be a JSON list, got {text!r}") from None
         if int in kinds:
-            try:
-                return int(raw)
-            except ValueError:
-                raise InvalidConfigError(f"{key} must be an integer, got {text!r}") from None
+            if not re.fullmatch(r"[+-]?[0-9]+", raw):
+                raise InvalidConfigError(f"{key} must be an integer, got {text!r}")
+            return int(raw)
         if float in kinds:
-            try:
+            if re.fullmatch(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(inf|nan)", raw, re.IGNORECASE):
                 return float(raw)
-            except ValueError:
-                if str not in kinds:
-                    raise InvalidConfigError(f"{key} must be a number, got {text!r}") from None
+            if str not in kinds:
+                raise InvalidConfigError(f"{key} must be a number, got {text!r}")
         return text
 
     def to_dict(self) -> dict:

@@ -12,13 +12,29 @@ __all__ = ["FELController", "PDController"]
 _VELOCITY_SOURCES = ("difference", "true")
 
 
+#: The largest gain accepted (V/rad, V s/rad): past it the +-10 V motors saturate at
+#: micro-radian errors and the mean squares of V_f overflow.
+MAX_GAIN = 1e6
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _gains(name: str, value, n: int) -> list[float]:
-    vals = [float(value)] * n if isinstance(value, (int, float)) else [float(v) for v in value]
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    if _is_number(value):
+        vals = [float(value)] * n
+    elif isinstance(value, (list, tuple)) and all(_is_number(v) for v in value):
+        vals = [float(v) for v in value]
+    else:
+        raise ValueError(f"{name} must be a number or {n} numbers, got {value!r}")
     if len(vals) != n:
         raise ValueError(f"{name} must be a number or {n} numbers, got {value!r}")
     for v in vals:
-        if not (math.isfinite(v) and v >= 0.0):
-            raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
+        if not (math.isfinite(v) and 0.0 <= v <= MAX_GAIN):
+            raise ValueError(f"{name} must be finite, non-negative and at most {MAX_GAIN:g}, got {value!r}")
     return vals
 
 
@@ -47,8 +63,10 @@ class PDController:
     ) -> None:
         if velocity not in _VELOCITY_SOURCES:
             raise ValueError(f"velocity must be one of {_VELOCITY_SOURCES}, got {velocity!r}")
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be positive, got {dt!r}")
+        if not (_is_number(dt) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive number (s), got {dt!r}")
+        if isinstance(n_joints, bool) or not isinstance(n_joints, int) or n_joints < 1:
+            raise ValueError(f"n_joints must be a positive integer, got {n_joints!r}")
         self.kp = _gains("kp", kp, n_joints)
         self.kd = _gains("kd", kd, n_joints)
         self.dt = float(dt)
@@ -114,8 +132,12 @@ class FELController:
     """
 
     def __init__(self, model, feedback: PDController, delay_steps: int = 0) -> None:
-        if not (isinstance(delay_steps, int) and delay_steps >= 0):
+        if isinstance(delay_steps, bool) or not (isinstance(delay_steps, int) and delay_steps >= 0):
             raise ValueError(f"delay_steps must be a non-negative integer, got {delay_steps!r}")
+        if not callable(getattr(feedback, "compute", None)):
+            raise TypeError(f"feedback must be a feedback controller such as PDController, got {feedback!r}")
+        if model is not None and not callable(model):
+            raise TypeError(f"model must be an inverse-dynamics model (callable) or None, got {model!r}")
         self.model = model
         self.feedback = feedback
         self.delay_steps = delay_steps

@@ -14,6 +14,7 @@ import random
 import signal
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -248,6 +249,9 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
         felnn.storage.CorruptFileError: Every checkpoint in the folder is damaged.
         felnn.storage.RunLockedError: Another process runs in the folder.
     """
+    if not isinstance(config, ExperimentConfig):
+        raise TypeError(f"config must be an ExperimentConfig, got {type(config).__name__}")
+    config = ExperimentConfig.from_dict(config.to_dict())  # validated again: fields may have been set since
     out = config.out_dir
     _prepare_out_dir(out)
     with RunLock(out), _Interrupts() as interrupts:
@@ -281,8 +285,9 @@ def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: boo
             fixed["before_test"] = ck.get("before_test")
         if test is not None and fixed["before_test"] is None:
             fixed["before_test"] = evaluate(model, test, config).state_dict()
-        # purge_step drops events logged after the checkpoint by an interrupted run.
-        writer = SummaryWriter(str(out), purge_step=start if start > 0 else None)
+        # purge_step hides the events an interrupted run logged after its checkpoint, and
+        # on a fresh start (--no-resume) those of the earlier run in this folder.
+        writer = SummaryWriter(str(out), purge_step=start)
         try:
             if start == 0:
                 writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
@@ -361,11 +366,18 @@ def _write_outputs(config, out: Path, model, plant, history, fixed, train, test,
 
     results = _results(config, model, plant, history, fixed, train, test, wall)
     test_traces = results.pop("_test_traces", None)
+    # The numbers first: a figure that fails to draw must not cost the results.
+    storage.atomic_write_json(out / "results.json", results)
     if config.figures and len(history) > 0:
-        paths = figures.experiment_figures(config, history, results, test_traces)
-        for p in paths:
-            figures.add_to_writer(writer, p)
-        results["figures"] = [p.name for p in paths]
+        try:
+            paths = figures.experiment_figures(config, history, results, test_traces)
+        except Exception as e:  # a plotting failure is reported, never fatal
+            warnings.warn(f"the figures of {out} were not drawn: {type(e).__name__}: {e}", stacklevel=2)
+            results["figures_error"] = f"{type(e).__name__}: {e}"
+        else:
+            for p in paths:
+                figures.add_to_writer(writer, p)
+            results["figures"] = [p.name for p in paths]
     metrics = {}
     if results["mse_last"]:
         metrics = {"hparam/mse_joint2_last": results["mse_last"][1], "hparam/mse_ratio_joint2": results["mse_ratio"][1]}

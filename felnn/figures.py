@@ -153,7 +153,9 @@ def experiment_figures(config, history, results: dict, test_traces: dict | None)
     if other and other_json.exists():
         try:
             other_results = json.loads(other_json.read_text())
-            other_results["mse_joint2"]
+            curve = other_results["mse_joint2"]
+            if not (isinstance(curve, list) and all(isinstance(v, (int, float)) for v in curve)):
+                raise ValueError("mse_joint2 is not a list of numbers")
         except (OSError, ValueError, KeyError, TypeError):
             other_results = None  # a damaged or foreign file: Fig. 7 needs both runs
         if other_results is not None:

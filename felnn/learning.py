@@ -139,6 +139,31 @@ def _start(plant, trajectory: Trajectory, controller, reset: bool) -> list[float
     return q
 
 
+def _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
+                         fast, progress) -> None:  # fmt: skip
+    if isinstance(repetitions, bool) or not (isinstance(repetitions, int) and repetitions > 0):
+        raise ValueError(f"repetitions must be a positive integer, got {repetitions!r}")
+    if model is not None and not isinstance(model, nn.Module):
+        raise TypeError(f"model must be a torch.nn.Module or None, got {model!r}")
+    if optimizer is not None and not isinstance(optimizer, torch.optim.Optimizer):
+        raise TypeError(f"optimizer must be a torch.optim.Optimizer or None, got {optimizer!r}")
+    if not isinstance(trajectory, Trajectory):
+        raise TypeError(f"trajectory must be a felnn.Trajectory, got {type(trajectory).__name__}")
+    if isinstance(start_repetition, bool) or not (isinstance(start_repetition, int) and start_repetition >= 0):
+        raise ValueError(f"start_repetition must be a non-negative integer, got {start_repetition!r}")
+    for name, flag in (("reset", reset), ("fast", fast)):
+        if not isinstance(flag, bool):
+            raise ValueError(f"{name} must be True or False, got {flag!r}")
+    keep = list(keep_traces)
+    if any(isinstance(r, bool) or not isinstance(r, int) or not -repetitions <= r < repetitions for r in keep):
+        raise ValueError(f"keep_traces must hold repetitions in [-{repetitions}, {repetitions}), got {keep!r}")
+    for rep, fn in (events or {}).items():
+        if not (isinstance(rep, int) and callable(fn)):
+            raise ValueError(f"events must map repetition numbers to callables fn(plant), got {rep!r}: {fn!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be a callable or None, got {progress!r}")
+
+
 def run(
     plant,
     model: nn.Module | None,
@@ -186,8 +211,8 @@ def run(
         ``DIVERGENCE_ERROR`` rad) the run stops at the end of that step and
         ``History.stopped`` says why.
     """
-    if not (isinstance(repetitions, int) and repetitions > 0):
-        raise ValueError(f"repetitions must be a positive integer, got {repetitions!r}")
+    _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
+                         fast, progress)  # fmt: skip
     n = getattr(plant, "dof", trajectory.n_joints)
     if trajectory.n_joints != n:
         raise ValueError(f"trajectory has {trajectory.n_joints} joints, plant has {n}")
@@ -307,6 +332,10 @@ def run(
             break
         mse = [x * inv_n for x in se]
         row = (mse, [x * inv_n for x in sff], [x * inv_n for x in sfb], [x * inv_n for x in stot])
+        if not all(math.isfinite(x) for part in row for x in part):
+            # Finite voltages whose squares overflow (absurd gains): a divergence too.
+            hist.stopped = f"non-finite mean squares at repetition {rep}: {row}"
+            break
         hist._append(rep, *row)
         if params and ((r + 1) % snapshot_every == 0 or r == repetitions - 1 or r == 0):
             hist.weights[rep] = [p.detach().clone() for p in params]

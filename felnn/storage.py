@@ -77,14 +77,18 @@ def _fault(stage: str, path: Path) -> None:
     spec = os.environ.get(FAULT_ENV)
     if not spec:
         return
-    which, at, sig = spec.rsplit(":", 2)
+    try:
+        which, at, sig = spec.rsplit(":", 2)
+        signum = getattr(signal, sig if sig.startswith("SIG") else f"SIG{sig}")
+    except (ValueError, AttributeError):
+        raise ValueError(f"{FAULT_ENV}={spec!r} must be '<n or file name>:<mid|replace>:<signal>'") from None
     if which.isdigit():
         hit = _writes == int(which)
     else:
         name, _, k = which.partition("#")
         hit = path.name == name and _writes_by_name.get(name) == int(k or 1)
     if hit and at == stage:
-        os.kill(os.getpid(), getattr(signal, sig if sig.startswith("SIG") else f"SIG{sig}"))
+        os.kill(os.getpid(), signum)
 
 
 def _temp_name(path: Path) -> Path:
@@ -216,8 +220,15 @@ def save_checkpoint(path: str | Path, data: dict) -> Path:
     buf = io.BytesIO()
     torch.save(payload, buf)
     if path.exists():
-        # A copy, not a hard link: damage to one file must not reach the other.
-        atomic_write_bytes(previous_checkpoint(path), path.read_bytes())
+        # The latest becomes the previous one only if it verifies (a damaged latest must
+        # never replace a good previous one) and differs from the new one. A copy, not a
+        # hard link, so that damage to one file cannot reach the other.
+        try:
+            current = _read_checkpoint(path)
+        except CorruptFileError:
+            current = None
+        if current is not None and digest({**current, "format": CHECKPOINT_FORMAT}) != payload["sha256"]:
+            atomic_write_bytes(previous_checkpoint(path), path.read_bytes())
     return atomic_write_bytes(path, buf.getvalue())
 
 
@@ -280,7 +291,7 @@ def cache_dir(*parts: str) -> Path:
 
     The root is ``$FELNN_CACHE``, else ``$XDG_CACHE_HOME/felnn``, else
     ``~/.cache/felnn``. Generated code is imported from here, so a folder that another
-    user owns is refused, and one that others may write to is made private.
+    user owns is refused, and the subfolders (and a root felnn creates) are made private.
 
     Raises:
         PermissionError: The folder belongs to another user.
@@ -291,14 +302,18 @@ def cache_dir(*parts: str) -> Path:
         root = str(Path(base) / "felnn")
     folder = Path(root, *parts)
     for level in [Path(root), *[Path(root, *parts[: i + 1]) for i in range(len(parts))]]:
+        created = not level.exists()
         level.mkdir(parents=True, exist_ok=True, mode=0o700)
         st = level.stat()
         if hasattr(os, "getuid") and st.st_uid != os.getuid():
             raise PermissionError(
                 f"cache folder {level} belongs to another user (uid {st.st_uid}); set {CACHE_ENV} to a folder of yours"
             )
-        if st.st_mode & 0o077:
-            os.chmod(level, 0o700)
+        # Only the folders felnn made are made private: a root the user chose keeps its
+        # mode; what felnn imports lives in its own private subfolders below it.
+        if created or level != Path(root):
+            if st.st_mode & 0o077:
+                os.chmod(level, 0o700)
     return folder
 
 

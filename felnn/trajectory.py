@@ -48,6 +48,8 @@ class Trajectory:
     dt: float
 
     def __post_init__(self) -> None:
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)):
+            raise TypeError(f"dt must be a number (s), got {self.dt!r}")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be positive, got {self.dt!r}")
         if self.t.ndim != 1 or self.t.numel() < 2:
@@ -82,13 +84,19 @@ class Trajectory:
     def from_arrays(cls, q, qd, qdd, dt: float, t=None) -> Trajectory:
         """Build from sampled arrays of shape (N, n) (tensors, arrays or nested lists)."""
 
-        def as_t(x):
-            return torch.as_tensor(x, dtype=torch.float64).clone()
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)):
+            raise TypeError(f"dt must be a number (s), got {dt!r}")
 
-        q, qd, qdd = as_t(q), as_t(qd), as_t(qdd)
+        def as_t(name, x):
+            try:
+                return torch.as_tensor(x, dtype=torch.float64).clone()
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(f"{name} must be numbers of shape (N, n), got {type(x).__name__}") from None
+
+        q, qd, qdd = as_t("q", q), as_t("qd", qd), as_t("qdd", qdd)
         if t is None:
             t = torch.arange(q.shape[0], dtype=torch.float64) * dt
-        return cls(as_t(t), q, qd, qdd, float(dt))
+        return cls(as_t("t", t), q, qd, qdd, float(dt))
 
     @classmethod
     def from_function(cls, fn: Callable[[torch.Tensor], torch.Tensor], duration: float, dt: float) -> Trajectory:

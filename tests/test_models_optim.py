@@ -156,7 +156,9 @@ def test_model_table():
         felnn.make_model("cnn")
 
 
-@pytest.mark.parametrize("module", ["features", "models", "optim", "control", "learning", "trajectory", "symbolic"])
+@pytest.mark.parametrize(
+    "module", ["features", "models", "optim", "control", "learning", "trajectory", "symbolic", "storage"]
+)
 def test_learner_modules_never_import_the_plant(module):
     """The learner sees only the desired trajectory, measurements and V_f."""
     import ast

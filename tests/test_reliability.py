@@ -70,6 +70,8 @@ _CONFIG_CASES = [
     ("physics_dt", 0.0), ("physics_dt", "0.001"), ("control_dt", -0.01), ("control_dt", 0.0015),
     ("feedback_delay", -1), ("feedback_delay", 1.5), ("velocity", "fast"), ("velocity", True),
     ("figures", "no"), ("figures", 1),
+    ("physics_dt", 1e-12), ("control_dt", 5.0), ("control_dt", 0.007), ("kp", 1e200), ("kd", 1e9),
+    ("tau", (1.0, 2.0)), ("tau", [[1.0]]),
 ]  # fmt: skip
 
 _plant = {}
@@ -160,7 +162,43 @@ _API_CASES = [
     ("parse bool", lambda: ExperimentConfig.parse_value("figures", "maybe"), "'maybe'"),
     ("parse int", lambda: ExperimentConfig.parse_value("seed", "1.5"), "'1.5'"),
     ("checkpoint of an object", lambda: storage.save_checkpoint(Path("/tmp/x.pt"), {"a": object()}), "object"),
+    ("PumaPlant tiny physics_dt", lambda: PumaPlant(physics_dt=1e-300), "1e-300"),
+    ("reset str", lambda: _shared_plant().reset("abc"), "'abc'"),
+    ("set_state outside limits",
+     lambda: _shared_plant().set_state({**_shared_plant().get_state(), "q": [0.0, 100.0, 0.0]}), "100.0"),
+    ("PD kp bool", lambda: PDController(True, 1.0), "True"),
+    ("PD kp str", lambda: PDController("abc", 1.0), "'abc'"),
+    ("PD kp huge", lambda: PDController(1e200, 1.0), "1e+200"),
+    ("PD dt bool", lambda: PDController(1.0, 1.0, dt=True), "True"),
+    ("PD dt str", lambda: PDController(1.0, 1.0, dt="0.01"), "'0.01'"),
+    ("PD n_joints 0", lambda: PDController(1.0, 1.0, n_joints=0), "0"),
+    ("PD n_joints float", lambda: PDController(1.0, 1.0, n_joints=2.5), "2.5"),
+    ("FELController feedback None", lambda: FELController(None, None), "None"),
+    ("run start_repetition<0", lambda: _run_with_kw(start_repetition=-5)(), "-5"),
+    ("run start_repetition str", lambda: _run_with_kw(start_repetition="a")(), "'a'"),
+    ("run keep_traces", lambda: _run_with_kw(keep_traces=(7,))(), "[7]"),
+    ("run fast str", lambda: _run_with_kw(fast="no")(), "'no'"),
+    ("run reset str", lambda: _run_with_kw(reset="no")(), "'no'"),
+    ("run optimizer str", lambda: _run_with_kw(optimizer="x")(), "'x'"),
+    ("run model str", _run_with(model="x"), "'x'"),
+    ("run events", lambda: _run_with_kw(events={0: 5})(), "5"),
+    ("run_experiment dict", lambda: ex.run_experiment({"name": "x"}), "dict"),
+    ("trajectory from_arrays dt str",
+     lambda: Trajectory.from_arrays(torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3, 3), dt="0.01"), "'0.01'"),
+    ("trajectory from_arrays dt bool",
+     lambda: Trajectory.from_arrays(torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3, 3), dt=True), "True"),
+    ("parse int underscores", lambda: ExperimentConfig.parse_value("seed", "1_0"), "'1_0'"),
+    ("parse int unicode digit", lambda: ExperimentConfig.parse_value("seed", "\u0663"), "'\u0663'"),
+    ("ablation no learners", lambda: AblationConfig(learners=()), "()"),
 ]  # fmt: skip
+
+
+def _run_with_kw(**kw):
+    def call():
+        return felnn.run(_shared_plant(), None, PDController(60, 1.2), felnn.training_pattern(), 1, **kw)
+
+    return call
+
 
 BAD_INPUT = [(f"config {k}={v!r}", _config(**{k: v}), repr(v)) for k, v in _CONFIG_CASES] + _API_CASES
 
@@ -175,6 +213,46 @@ def test_bad_input_gives_a_clear_error_naming_the_value(case, call, needle):
 
 def test_there_are_at_least_80_bad_input_cases():
     assert len(BAD_INPUT) >= 80
+
+
+def test_a_run_validates_its_config_again(tmp_path):
+    config = _short(tmp_path)
+    config.repetitions = 0  # set after construction
+    with pytest.raises(ValueError, match="repetitions must be an integer >= 1, got 0"):
+        ex.run_experiment(config)
+
+
+def test_the_pattern_periods_the_config_checks_are_the_patterns(tmp_path):
+    from felnn.config import PATTERN_PERIODS
+
+    for name, period in PATTERN_PERIODS.items():
+        assert ex._TRAJECTORIES[name]().duration == pytest.approx(period)
+
+
+class _Shouting(PDController):
+    """Finite but absurd feedback voltages, whose squares overflow."""
+
+    def compute(self, *a, **k):
+        return [1e200 * v for v in super().compute(*a, **k)]
+
+
+def test_mean_squares_that_overflow_stop_the_run(plant):
+    h = felnn.run(plant, None, _Shouting(60.0, 1.2), felnn.training_pattern(), 2)
+    assert h.stopped is not None and "non-finite mean squares" in h.stopped and len(h) == 0
+
+
+def test_cli_ablate_with_no_learners_is_bad_input(tmp_path, capsys):
+    assert cli_main(["ablate", "--quick", "--learners", ",", "--logdir", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith("felnn: error: learners must name at least one")
+
+
+def test_a_damaged_sibling_run_costs_no_results(tmp_path):
+    """Fig. 7 reads exp1's results.json beside exp2's: a damaged one is skipped."""
+    (tmp_path / "exp1").mkdir()
+    (tmp_path / "exp1" / "results.json").write_text('{"mse_joint2": 5}')
+    res = ex.run_experiment(ExperimentConfig.preset("exp2", repetitions=1, test=None, logdir=str(tmp_path)))
+    assert "fig7_exp1_vs_exp2.png" not in res["figures"]
+    assert json.loads((tmp_path / "exp2" / "results.json").read_text())["figures"] == res["figures"]
 
 
 _CLI_CASES = [
@@ -489,6 +567,22 @@ def test_damaged_checkpoints_without_a_good_one_stop_clearly(tmp_path, capsys, h
     assert cli_main([*args, "--no-resume"]) == 0
 
 
+def test_a_damaged_latest_checkpoint_never_replaces_a_good_previous_one(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    storage.save_checkpoint(path, {"step": 1, "w": torch.ones(3)})
+    storage.save_checkpoint(path, {"step": 2, "w": torch.ones(3) * 2})
+    _flip_a_bit_in_the_largest_tensor(path)
+    with pytest.warns(UserWarning, match="previous checkpoint"):
+        assert storage.load_checkpoint(path)[0]["step"] == 1
+    storage.save_checkpoint(path, {"step": 3, "w": torch.ones(3) * 3})
+    assert storage.load_checkpoint(storage.previous_checkpoint(path))[0]["step"] == 1
+    # The same contents again (a Ctrl-C right after a periodic checkpoint) keep the previous one.
+    storage.save_checkpoint(path, {"step": 3, "w": torch.ones(3) * 3})
+    assert storage.load_checkpoint(storage.previous_checkpoint(path))[0]["step"] == 1
+    storage.save_checkpoint(path, {"step": 4, "w": torch.ones(3) * 4})
+    assert storage.load_checkpoint(storage.previous_checkpoint(path))[0]["step"] == 3
+
+
 def test_checkpoints_load_with_weights_only_and_hold_their_digest(tmp_path):
     ex.run_experiment(_short(tmp_path))
     raw = torch.load(tmp_path / "exp2" / "checkpoint.pt", weights_only=True)
@@ -544,9 +638,12 @@ def test_the_cache_is_per_user_and_private(tmp_path, monkeypatch):
     shared = tmp_path / "shared"
     shared.mkdir(mode=0o777)
     os.chmod(shared, 0o777)
+    (shared / "urdf").mkdir(mode=0o777)
+    os.chmod(shared / "urdf", 0o777)
     monkeypatch.setenv(storage.CACHE_ENV, str(shared))
     storage.cache_dir("urdf")
-    assert (shared.stat().st_mode & 0o777) == 0o700
+    # A root the user chose keeps its mode; felnn's own subfolder is made private.
+    assert (shared.stat().st_mode & 0o777) == 0o777 and (shared / "urdf").stat().st_mode & 0o777 == 0o700
     if hasattr(os, "geteuid") and os.geteuid() == 0:
         other = tmp_path / "other"
         other.mkdir(mode=0o700)

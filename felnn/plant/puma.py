@@ -36,6 +36,11 @@ PAPER_PAYLOAD = 0.315
 #: is not a load this arm can carry, and is refused rather than simulated.
 MAX_PAYLOAD = 2.0
 
+#: At most this many physics steps per control period, and control periods of at most
+#: MAX_CONTROL_DT seconds: beyond them a run would take hours per simulated second.
+MAX_SUBSTEPS = 1000
+MAX_CONTROL_DT = 1.0
+
 #: The largest joint speed a state may have (rad/s): about three times the no-load
 #: speed of the fastest joint (12 V over the back-EMF constant, through the gear).
 MAX_JOINT_SPEED = 50.0
@@ -56,10 +61,12 @@ def _as_vector(name: str, value, n: int) -> list[float]:
             raise ValueError(f"{name} must have shape ({n},), got {tuple(value.shape)}")
         out = value.tolist()
     else:
+        if isinstance(value, (str, bytes)):
+            raise ValueError(f"{name} must be a length-{n} vector of numbers, got {value!r}")
         try:
             out = [float(v) for v in value]
-        except TypeError:
-            raise ValueError(f"{name} must be a length-{n} vector, got {value!r}") from None
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a length-{n} vector of numbers, got {value!r}") from None
         if len(out) != n:
             raise ValueError(f"{name} must have shape ({n},), got length {len(out)}")
     for v in out:
@@ -107,6 +114,11 @@ class PumaPlant:
         n_sub = round(control_dt / physics_dt)
         if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
             raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
+        if n_sub > MAX_SUBSTEPS or control_dt > MAX_CONTROL_DT:
+            raise ValueError(
+                f"control_dt={control_dt!r} / physics_dt={physics_dt!r} gives {n_sub} physics steps per control "
+                f"period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
+            )
         if encoder_resolution is not None:
             encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt = float(physics_dt)
@@ -220,7 +232,10 @@ class PumaPlant:
         """Restore :meth:`get_state`'s output."""
         if self.payload != state["payload"]:
             self.attach_payload(state["payload"])
-        self._sim.reset_joints(state["q"], state["qd"])
+        q = _as_vector("state['q']", state["q"], self._dof)
+        qd = _as_vector("state['qd']", state["qd"], self._dof)
+        self._check_state(q, qd)
+        self._sim.reset_joints(q, qd)
         self._states = None
         self._steps = int(state["steps"])
         self._last_list = list(state["last_voltage"])
