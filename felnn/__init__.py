@@ -1,21 +1,54 @@
 """felnn: feedback-error-learning control of robot manipulators in PyTorch.
 
 Reproduces Miyamoto, Kawato, Setoyama & Suzuki (1988) on a simulated PUMA 260.
+
+The names below load on first use (PEP 562), so that ``import felnn`` and the command
+line start at once and a Ctrl-C during start-up is handled like any other.
 """
 
-from felnn.ablation import AblationConfig, run_ablation
-from felnn.baselines import ComputedTorque, direct_inverse_learning
-from felnn.control import FELController, PDController
-from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
-from felnn.features import table1_features
-from felnn.learning import History, run
-from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
-from felnn.optim import RULES, FELOptimizer, NLMSOptimizer, RLSOptimizer, fel_backward, make_optimizer
-from felnn.plant import LinkParams, MotorParams, Puma260Params, PumaPlant
-from felnn.symbolic import SymbolicBasis, symbolic_basis
-from felnn.trajectory import Trajectory, exciting_pattern, multisine, random_multisine, test_pattern, training_pattern
+import importlib
+from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
+
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "AblationConfig": "felnn.ablation",
+    "BasisInverseDynamics": "felnn.models",
+    "ComputedTorque": "felnn.baselines",
+    "ExperimentConfig": "felnn.experiments",
+    "FELController": "felnn.control",
+    "FELOptimizer": "felnn.optim",
+    "History": "felnn.learning",
+    "LinkParams": "felnn.plant",
+    "MLPInverseDynamics": "felnn.models",
+    "MODELS": "felnn.models",
+    "MotorParams": "felnn.plant",
+    "NLMSOptimizer": "felnn.optim",
+    "PDController": "felnn.control",
+    "Puma260Params": "felnn.plant",
+    "PumaPlant": "felnn.plant",
+    "RLSOptimizer": "felnn.optim",
+    "RULES": "felnn.optim",
+    "SymbolicBasis": "felnn.symbolic",
+    "Table1Basis": "felnn.models",
+    "Trajectory": "felnn.trajectory",
+    "direct_inverse_learning": "felnn.baselines",
+    "exciting_pattern": "felnn.trajectory",
+    "fel_backward": "felnn.optim",
+    "make_learning_rule": "felnn.experiments",
+    "make_model": "felnn.models",
+    "make_optimizer": "felnn.optim",
+    "multisine": "felnn.trajectory",
+    "random_multisine": "felnn.trajectory",
+    "run": "felnn.learning",
+    "run_ablation": "felnn.ablation",
+    "run_experiment": "felnn.experiments",
+    "symbolic_basis": "felnn.symbolic",
+    "table1_features": "felnn.features",
+    "test_pattern": "felnn.trajectory",
+    "training_pattern": "felnn.trajectory",
+}
 
 __all__ = [
     "MODELS",
@@ -54,3 +87,41 @@ __all__ = [
     "test_pattern",
     "training_pattern",
 ]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    try:
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as e:
+        if e.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
+
+if TYPE_CHECKING:  # static tools see the real imports
+    from felnn.ablation import AblationConfig, run_ablation
+    from felnn.baselines import ComputedTorque, direct_inverse_learning
+    from felnn.control import FELController, PDController
+    from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
+    from felnn.features import table1_features
+    from felnn.learning import History, run
+    from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
+    from felnn.optim import RULES, FELOptimizer, NLMSOptimizer, RLSOptimizer, fel_backward, make_optimizer
+    from felnn.plant import LinkParams, MotorParams, Puma260Params, PumaPlant
+    from felnn.symbolic import SymbolicBasis, symbolic_basis
+    from felnn.trajectory import (
+        Trajectory,
+        exciting_pattern,
+        multisine,
+        random_multisine,
+        test_pattern,
+        training_pattern,
+    )

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
-from felnn.ablation import CONDITIONS, LEARNERS, AblationConfig, run_ablation
-from felnn.config import ConfigMismatchError, InvalidConfigError
-from felnn.experiments import CONFIG_RULES, ExperimentConfig, RunInterrupted, run_experiment
+# Only light modules here: torch, PyBullet and the rest load inside main(), where a
+# Ctrl-C during start-up is caught like any other.
 from felnn.storage import CorruptFileError, RunLockedError, finite_json
 
 _PRESETS = ("exp1", "exp2", "exp3", "exp4")
@@ -38,6 +38,9 @@ def _setting(text: str) -> tuple[str, str]:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from felnn.ablation import CONDITIONS, LEARNERS
+    from felnn.config import CONFIG_RULES
+
     p = argparse.ArgumentParser(
         prog="felnn",
         description="Feedback-error-learning experiments (Miyamoto et al. 1988)",
@@ -91,6 +94,8 @@ def _given(args, keys: tuple[str, ...]) -> dict:
 
 
 def _ablate(args) -> int:
+    from felnn.ablation import AblationConfig, run_ablation
+
     overrides = _given(
         args, ("learners", "conditions", "seeds", "repetitions", "payload_repetitions", "workers", "logdir")
     )
@@ -110,6 +115,9 @@ def _ablate(args) -> int:
 
 
 def _run(args) -> int:
+    from felnn.config import ExperimentConfig
+    from felnn.experiments import RunInterrupted, run_experiment
+
     overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
                               "payload_at", "checkpoint_every"))  # fmt: skip
     try:
@@ -151,16 +159,24 @@ class _BadInput(ValueError):
     """A command-line value that no config accepts."""
 
 
-#: Expected failures -> exit code: bad input 2; an unusable file or folder, or a busy
-#: one, 1. Anything else is unexpected (exit 1, reported as such).
-_EXIT_CODES = (
-    (_BadInput, 2), (InvalidConfigError, 2), (ConfigMismatchError, 2),
-    (CorruptFileError, 1), (RunLockedError, 1), (OSError, 1),
-)  # fmt: skip
+def _exit_codes() -> tuple:
+    """Expected failures -> exit code: bad input 2; an unusable file or folder, or a
+    busy one, 1. Anything else is unexpected (exit 1, reported as such)."""
+    from felnn.config import ConfigMismatchError, InvalidConfigError
+
+    return (
+        (_BadInput, 2), (InvalidConfigError, 2), (ConfigMismatchError, 2),
+        (CorruptFileError, 1), (RunLockedError, 1), (OSError, 1),
+    )  # fmt: skip
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    """The ``felnn`` command; returns its exit code."""
+    try:
+        args = _parser().parse_args(argv)
+    except KeyboardInterrupt:
+        print("\nfelnn: interrupted", file=sys.stderr)
+        return 130
     handler = {"run": _run, "ablate": _ablate}[args.command]
     if getattr(args, "debug", False):
         return handler(args)
@@ -170,12 +186,24 @@ def main(argv=None) -> int:
         print("\nfelnn: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # one clear line instead of a traceback; --debug shows it
-        code = next((c for kind, c in _EXIT_CODES if isinstance(e, kind)), None)
+        code = next((c for kind, c in _exit_codes() if isinstance(e, kind)), None)
         kind = "error" if code is not None else f"unexpected {type(e).__name__}"
         text = " ".join(str(e).split()) or type(e).__name__
         print(f"felnn: {kind}: {text} (--debug shows the traceback)", file=sys.stderr)
         return 1 if code is None else code
 
 
+def console_main() -> None:
+    """Entry point of the ``felnn`` script and ``python -m felnn.cli``."""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        print("\nfelnn: interrupted", file=sys.stderr)
+        code = 130
+    # The work is done and reported: a Ctrl-C while Python shuts down changes nothing.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -366,8 +366,8 @@ def _write_outputs(config, out: Path, model, plant, history, fixed, train, test,
 
     results = _results(config, model, plant, history, fixed, train, test, wall)
     test_traces = results.pop("_test_traces", None)
-    # The numbers first: a figure that fails to draw must not cost the results.
-    storage.atomic_write_json(out / "results.json", results)
+    # results.json is written once, last: until then the previous one stays whole; a
+    # figure that fails to draw is reported in it rather than costing it.
     if config.figures and len(history) > 0:
         try:
             paths = figures.experiment_figures(config, history, results, test_traces)

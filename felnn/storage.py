@@ -28,8 +28,6 @@ import signal
 import warnings
 from pathlib import Path
 
-import torch
-
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CorruptFileError",
@@ -168,6 +166,8 @@ def atomic_savefig(fig, path: str | Path, **kwargs) -> Path:
 
 # ---------------------------------------------------------------------- checkpoints
 def _feed(h, value) -> None:
+    import torch  # here, not at the top: the command line imports this module first
+
     if isinstance(value, torch.Tensor):
         t = value.detach().cpu().contiguous()
         h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
@@ -212,6 +212,8 @@ def save_checkpoint(path: str | Path, data: dict) -> Path:
     ``data`` plus ``"format"`` and ``"sha256"``. At every instant ``path`` is a complete
     checkpoint (the old or the new one).
     """
+    import torch
+
     path = Path(path)
     if "sha256" in data or "format" in data:
         raise ValueError("checkpoint data must not use the reserved keys 'sha256' and 'format'")
@@ -233,6 +235,8 @@ def save_checkpoint(path: str | Path, data: dict) -> Path:
 
 
 def _read_checkpoint(path: Path) -> dict:
+    import torch
+
     try:
         data = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ...

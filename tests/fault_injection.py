@@ -192,9 +192,9 @@ def interrupt_trial(root: Path, ref, name: str, sig: int, delay: float | None, f
     finished_anyway = proc.returncode == 0
     clean_exit = proc.returncode in (0, 130, -signal.SIGKILL) and "Traceback" not in err
     if proc.returncode == -signal.SIGINT:
-        # Ctrl-C while Python was still importing torch, before felnn's code ran: Python
-        # ends the process itself. Held if nothing was touched.
-        clean_exit = "KeyboardInterrupt" in err and "felnn/experiments.py" not in err
+        # Ctrl-C in the first milliseconds, before felnn's code runs: Python ends the
+        # process itself. Held if nothing was touched (checked below).
+        clean_exit = "Traceback" not in err or "KeyboardInterrupt" in err.splitlines()[-1]
     if sig == signal.SIGINT and proc.returncode == 130:
         # The message may only claim a checkpoint that exists.
         claims = "checkpoint written to" in err

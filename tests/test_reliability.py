@@ -701,3 +701,10 @@ def test_weights_that_blow_up_leave_no_nan_on_disk(tmp_path):
 def test_the_fault_script_runs_as_a_script(tmp_path):
     proc = subprocess.run([sys.executable, str(Path(fi.__file__)), "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "--sigkill" in proc.stdout
+
+
+def test_the_command_line_starts_without_torch_so_ctrl_c_is_caught_early():
+    """Everything heavy loads inside main(), under its Ctrl-C handler."""
+    code = "import sys, felnn.cli; print('torch' in sys.modules, 'pybullet' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout
+    assert out.split() == ["False", "False"]
