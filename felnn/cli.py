@@ -170,13 +170,46 @@ def _exit_codes() -> tuple:
     )  # fmt: skip
 
 
+def _load_parser() -> argparse.ArgumentParser | None:
+    """The parser, whose construction imports torch and PyBullet: None if a Ctrl-C came
+    meanwhile. Some of their import code catches KeyboardInterrupt and goes on, so a
+    Ctrl-C here is recorded, not raised."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return _parser()
+    pending = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        parser = _parser()
+    finally:
+        signal.signal(signal.SIGINT, old)
+    return None if pending else parser
+
+
+def _interrupted(e: BaseException) -> bool:
+    """Whether ``e`` is, or was raised while handling, a Ctrl-C."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def main(argv=None) -> int:
     """The ``felnn`` command; returns its exit code."""
     try:
-        args = _parser().parse_args(argv)
-    except KeyboardInterrupt:
-        print("\nfelnn: interrupted", file=sys.stderr)
+        parser = _load_parser()
+    except BaseException as e:
+        if not _interrupted(e):
+            raise
+        parser = None
+    if parser is None:
+        print("\nfelnn: interrupted before anything was written", file=sys.stderr)
         return 130
+    args = parser.parse_args(argv)
     handler = {"run": _run, "ablate": _ablate}[args.command]
     if getattr(args, "debug", False):
         return handler(args)
@@ -186,6 +219,9 @@ def main(argv=None) -> int:
         print("\nfelnn: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # one clear line instead of a traceback; --debug shows it
+        if _interrupted(e):
+            print("\nfelnn: interrupted", file=sys.stderr)
+            return 130
         code = next((c for kind, c in _exit_codes() if isinstance(e, kind)), None)
         kind = "error" if code is not None else f"unexpected {type(e).__name__}"
         text = " ".join(str(e).split()) or type(e).__name__
