@@ -38,6 +38,25 @@ def _gains(name: str, value, n: int) -> list[float]:
     return vals
 
 
+def _sampled_radius(j: float, b: float, kp: float, kd: float, dt: float, substeps: int) -> float:
+    """Spectral radius of one joint's closed loop J qdd + B qd = C V (per unit C), with
+    V held over ``dt`` and integrated by ``substeps`` semi-implicit Euler steps."""
+    h = dt / substeps
+    phi = torch.eye(2, dtype=torch.float64)
+    gam = torch.zeros(2, dtype=torch.float64)
+    step = torch.tensor([[1.0, h], [0.0, 1.0]], dtype=torch.float64) @ torch.tensor(
+        [[1.0, 0.0], [0.0, 1.0 - h * b / j]], dtype=torch.float64
+    )
+    push = torch.tensor([[h * h / j], [h / j]], dtype=torch.float64)[:, 0]
+    for _ in range(substeps):
+        phi, gam = step @ phi, step @ gam + push
+    # State (q_k, qd_k, q_{k-1}); V_k = -kp q_k - kd (q_k - q_{k-1}) / dt.
+    k = torch.tensor([-kp - kd / dt, 0.0, kd / dt], dtype=torch.float64)
+    top = torch.cat([phi, torch.zeros(2, 1, dtype=torch.float64)], 1) + gam[:, None] * k[None, :]
+    a = torch.cat([top, torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)], 0)
+    return torch.linalg.eigvals(a).abs().max().item()
+
+
 class PDController:
     """Eq. 5: V_f = Kp (q_d - q) + Kd (qd_d - qd), in volts.
 
@@ -76,6 +95,70 @@ class PDController:
 
     def __repr__(self) -> str:
         return f"PDController(kp={self.kp}, kd={self.kd}, dt={self.dt}, velocity={self.velocity!r})"
+
+    @classmethod
+    def for_plant(
+        cls,
+        plant,
+        *,
+        bandwidth: float = 2.0,
+        damping: float = 0.7,
+        max_sag: float = 0.05,
+        velocity: str = "difference",
+        poses: int = 64,
+    ) -> PDController:
+        """Gains for any plant, designed once from its nominal inertia and motors.
+
+        Each joint is treated as J qdd + B qd = C V with V = kp e + kd de/dt: natural
+        frequency 2 pi ``bandwidth`` (Hz) and damping ratio ``damping`` give
+        kp = J w^2 / C and kd = (2 zeta w J - B) / C (at least 5 % of 2 zeta w J / C);
+        kp is raised where gravity would bend the joint more than ``max_sag`` rad, and
+        both are halved until the sampled loop's poles lie within radius 0.95 at
+        ``control_dt``.
+        J / C is the largest diagonal of (A + M(q)) / C over ``poses`` poses within the
+        joint limits, and B / C the viscous term, both read once from
+        ``plant.inverse_dynamics`` as an engineer reads a data sheet; the controller then
+        sees only measurements. 2 Hz leaves a visible tracking error to learn at the
+        paper's 10 ms period; on the PUMA it gives gains close to Exp II's.
+        """
+        for name, v in (("bandwidth", bandwidth), ("damping", damping)):
+            if not (_is_number(v) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        n = plant.dof
+        gen = torch.Generator().manual_seed(0)
+        lo = torch.tensor([max(a, -math.pi) for a, _ in plant.limits], dtype=torch.float64)
+        hi = torch.tensor([min(b, math.pi) for _, b in plant.limits], dtype=torch.float64)
+        q = lo + (hi - lo) * (0.1 + 0.8 * torch.rand(poses, n, generator=gen, dtype=torch.float64))
+        zero = torch.zeros_like(q)
+        bias = plant.inverse_dynamics(q, zero, zero)
+        j_over_c = torch.zeros(n, dtype=torch.float64)
+        b_over_c = torch.zeros(n, dtype=torch.float64)
+        for j in range(n):
+            e = torch.zeros(n, dtype=torch.float64)
+            e[j] = 1.0
+            j_over_c[j] = (plant.inverse_dynamics(q, zero, zero + e) - bias)[:, j].max()
+            # Odd in qd: Coulomb saturates by 1 and 2 rad/s, Coriolis is even and cancels.
+            q0 = q[:1]
+            odd = [(plant.inverse_dynamics(q0, s * e[None], zero[:1]) - plant.inverse_dynamics(q0, -s * e[None],
+                    zero[:1]))[0, j] / 2 for s in (1.0, 2.0)]  # fmt: skip
+            b_over_c[j] = odd[1] - odd[0]
+        w = 2 * math.pi * bandwidth
+        # Stiff enough that gravity alone bends no joint more than max_sag rad.
+        kp = torch.maximum(j_over_c * w * w, bias.abs().amax(0) / max_sag)
+        kd = torch.maximum(2 * damping * w * j_over_c - b_over_c, 0.05 * 2 * damping * w * j_over_c)
+        sub = max(1, round(plant.control_dt / getattr(plant, "physics_dt", plant.control_dt)))
+        for j in range(n):
+            # Halve both gains until the sampled loop (zero-order hold over control_dt,
+            # semi-implicit Euler substeps, backward-difference velocity) is stable
+            # with margin: its poles inside radius 0.95, or, for small gains where the
+            # position pole nears 1, strictly inside the unit circle.
+            for _ in range(40):
+                radius = _sampled_radius(float(j_over_c[j]), float(b_over_c[j]), float(kp[j]), float(kd[j]),
+                                         plant.control_dt, sub)  # fmt: skip
+                if radius <= 0.95:
+                    break
+                kp[j], kd[j] = kp[j] / 2, kd[j] / 2
+        return cls(kp.tolist(), kd.tolist(), plant.control_dt, n_joints=n, velocity=velocity)
 
     def reset(self, q_measured=None) -> None:
         """Forget the previous measurement; the first difference then uses ``q_measured``."""

@@ -155,6 +155,11 @@ class PumaPlant:
         return self._dof
 
     @property
+    def limits(self) -> tuple[tuple[float, float], ...]:
+        """(lower, upper) per joint (rad)."""
+        return tuple(self._limits)
+
+    @property
     def chain(self):
         """The arm's description (:class:`felnn.plant.chain.Chain`), with the current
         payload: ground truth, for :func:`felnn.symbolic_basis`, tests and reports."""

@@ -1,0 +1,411 @@
+"""Any serial arm from a URDF as a voltage-driven plant, with its exact inverse model.
+
+:class:`ArmPlant` is :class:`felnn.PumaPlant`'s motor model and physics step for any
+fixed-base serial URDF (:func:`felnn.plant.arm.load_urdf`): each joint has a DC motor
+(:class:`JointMotor`), every physics step solves (M + A) qdd = C V - B qd - Fc sig(qd) - h
+with PyBullet's M and h and applies tau = u - A qdd, so that PyBullet realizes exactly
+
+    (A + M(q)) qdd + h(q, qd) + B qd + Fc tanh(qd / w) = C V,  |V| <= V_max,
+
+under a zero-order hold of ``control_dt``. Its truth (:meth:`ArmPlant.inverse_dynamics`,
+:meth:`ArmPlant.true_weights`) is an independent Newton-Euler model of the same
+URDF (:mod:`felnn.plant.arm_dynamics`), checked against pinocchio in the tests.
+
+URDFs carry no motor data, so :meth:`JointMotor.sized_for` gives each joint a motor
+sized from its limits (documented there); ``motors="ideal"`` gives torque actuators.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from felnn.plant.arm import ArmModel, load_urdf
+from felnn.plant.arm_dynamics import mass_matrix, rnea
+from felnn.plant.bullet import BulletSim
+from felnn.plant.puma import MAX_CONTROL_DT, MAX_JOINT_SPEED, MAX_SUBSTEPS, _as_vector, _positive_number
+
+__all__ = ["ROBOTS", "ArmPlant", "JointMotor"]
+
+#: Coulomb friction of a sized motor, as a share of the joint's effort limit.
+COULOMB_SHARE = 0.02
+#: A sized motor's no-load speed, as a multiple of the joint's velocity limit.
+NO_LOAD_SPEED = 2.0
+#: A sized motor's mechanical time constant J_rotor R / (kt ke) (s): reflected through
+#: any gear, armature / viscous = this. DC servo motors: 10-100 ms; the PUMA model's
+#: motor: 0.11 s. It also keeps the explicit viscous term stable at a 1 ms physics step.
+MECHANICAL_TIME_CONSTANT = 0.05
+
+
+@dataclass(frozen=True)
+class JointMotor:
+    """A joint's actuator, in joint-side units.
+
+    Attributes:
+        gain: C, joint torque per volt at stall (N m / V).
+        armature: A, reflected rotor inertia (kg m^2).
+        viscous: B, viscous friction plus back-EMF (N m s / rad).
+        coulomb: Fc, Coulomb friction (N m).
+        voltage_limit: |V| <= voltage_limit (V).
+    """
+
+    gain: float
+    armature: float
+    viscous: float
+    coulomb: float
+    voltage_limit: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("gain", "voltage_limit"):
+            _positive_number(name, getattr(self, name))
+        for name in ("armature", "viscous", "coulomb"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
+
+    @classmethod
+    def from_params(cls, motor) -> JointMotor:
+        """From a :class:`felnn.MotorParams` (gear, kt, ke, R, ...)."""
+        return cls(motor.gain, motor.armature, motor.viscous, motor.coulomb, motor.voltage_limit)
+
+    @classmethod
+    def sized_for(cls, effort: float, velocity: float, voltage_limit: float = 10.0) -> JointMotor:
+        """A geared DC motor sized to a joint's limits.
+
+        - ``voltage_limit`` at stall gives the effort limit: C = effort / V_max.
+        - Its no-load speed is :data:`NO_LOAD_SPEED` x the velocity limit, so the
+          back-EMF damping is B = C V_max / that speed.
+        - Its armature is A = B x :data:`MECHANICAL_TIME_CONSTANT`.
+        - Its Coulomb friction is :data:`COULOMB_SHARE` of the effort limit.
+
+        Args:
+            effort: The joint's effort limit (N m), finite.
+            velocity: The joint's velocity limit (rad/s), finite.
+        """
+        for name, v in (("effort", effort), ("velocity", velocity)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"sizing a motor needs a finite positive {name} limit, got {v!r}")
+        gain = effort / voltage_limit
+        viscous = gain * voltage_limit / (NO_LOAD_SPEED * velocity)
+        return cls(gain, MECHANICAL_TIME_CONSTANT * viscous, viscous, COULOMB_SHARE * effort, voltage_limit)
+
+    @classmethod
+    def ideal(cls, effort: float = math.inf) -> JointMotor:
+        """A torque actuator: C = 1 N m per 'volt', no armature, no friction; it
+        saturates at the effort limit (none if infinite)."""
+        return cls(1.0, 0.0, 0.0, 0.0, effort if math.isfinite(effort) else 1e12)
+
+
+def _data_path(name: str) -> str:
+    import pybullet_data
+
+    return str(Path(pybullet_data.getDataPath()) / name)
+
+
+#: Named robots: URDF inside ``pybullet_data`` and end link.
+ROBOTS = {
+    "iiwa": ("kuka_iiwa/model.urdf", None),
+    "panda": ("franka_panda/panda.urdf", "panda_link8"),
+}
+
+
+class ArmPlant:
+    """A fixed-base serial arm from a URDF, simulated in PyBullet and driven by voltage.
+
+    Args:
+        urdf: A URDF file, or an :class:`~felnn.plant.arm.ArmModel`.
+        end_link: The chain's last link, for a URDF whose revolute joints branch.
+        motors: ``"sized"`` (default, :meth:`JointMotor.sized_for` each joint), ``"ideal"``
+            (torque actuators), or one :class:`JointMotor` per joint.
+        physics_dt: Physics step (s).
+        control_dt: Control period (s), an integer multiple of ``physics_dt``.
+        encoder_resolution: If given, measured angles are rounded to this many rad.
+        gravity: Gravitational acceleration along -z of the base (m/s^2).
+        coulomb_width: Width of the smooth Coulomb sign tanh(qd / w) (rad/s).
+
+    Attributes:
+        arm: The arm's description (ground truth: masses and inertias included).
+        motors: One :class:`JointMotor` per joint.
+        payload: Mass of the point payload at the last joint's frame origin (kg).
+    """
+
+    def __init__(
+        self,
+        urdf,
+        *,
+        end_link: str | None = None,
+        motors="sized",
+        physics_dt: float = 1e-3,
+        control_dt: float = 1e-2,
+        encoder_resolution: float | None = None,
+        gravity: float = 9.81,
+        coulomb_width: float = 0.05,
+    ) -> None:
+        if isinstance(urdf, ArmModel):
+            self._nominal = urdf
+        else:
+            self._nominal = load_urdf(urdf, end_link, gravity=gravity)
+        physics_dt = _positive_number("physics_dt", physics_dt)
+        control_dt = _positive_number("control_dt", control_dt)
+        self.coulomb_width = _positive_number("coulomb_width", coulomb_width)
+        n_sub = round(control_dt / physics_dt)
+        if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
+            raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
+        if n_sub > MAX_SUBSTEPS or control_dt > MAX_CONTROL_DT:
+            raise ValueError(f"control_dt={control_dt!r} / physics_dt={physics_dt!r}: at most {MAX_SUBSTEPS} steps")
+        if encoder_resolution is not None:
+            encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
+        self.physics_dt, self.control_dt, self._n_sub = physics_dt, control_dt, n_sub
+        self.encoder_resolution = encoder_resolution
+        self.arm = self._nominal
+        self.motors = self._make_motors(motors)
+        m = self.motors
+        self._vmax = [x.voltage_limit for x in m]
+        self._arrays = tuple(np.array([getattr(x, k) for x in m]) for k in ("armature", "gain", "viscous", "coulomb"))
+        self.payload = 0.0
+        self._sim = BulletSim(self.arm.to_urdf(), physics_dt, self.arm.gravity)
+        if len(self._sim.movable) != self.dof:
+            raise RuntimeError(f"PyBullet found {len(self._sim.movable)} revolute joints, the arm has {self.dof}")
+        self._basis = None
+        self._states = None
+        self._steps = 0
+        self._last_list = [0.0] * self.dof
+        self.reset(self._rest_pose())
+
+    @classmethod
+    def preset(cls, name: str, **kwargs) -> ArmPlant:
+        """A named robot of :data:`ROBOTS` (``"iiwa"``, ``"panda"``), URDF from pybullet_data."""
+        if name not in ROBOTS:
+            raise ValueError(f"unknown robot {name!r}; choose from {sorted(ROBOTS)} or give a URDF path")
+        path, end = ROBOTS[name]
+        return cls(_data_path(path), end_link=kwargs.pop("end_link", end), **kwargs)
+
+    def _make_motors(self, motors) -> tuple[JointMotor, ...]:
+        if motors == "ideal":
+            return tuple(JointMotor.ideal(j.effort) for j in self.arm.joints)
+        if motors == "sized":
+            missing = [j.name for j in self.arm.joints if not (math.isfinite(j.effort) and math.isfinite(j.velocity))]
+            if missing:
+                raise ValueError(
+                    f"joints {missing} have no effort or velocity limit to size a motor from; "
+                    "give motors=[JointMotor(...), ...] or motors='ideal'"
+                )
+            return tuple(JointMotor.sized_for(j.effort, j.velocity) for j in self.arm.joints)
+        motors = tuple(motors)
+        if len(motors) != self.dof or not all(isinstance(m, JointMotor) for m in motors):
+            raise ValueError(f"motors must be 'sized', 'ideal' or {self.dof} JointMotor, got {motors!r}")
+        return motors
+
+    def _rest_pose(self) -> list[float]:
+        """q = 0 clipped into the joint limits."""
+        return [min(max(0.0, j.lower), j.upper) for j in self.arm.joints]
+
+    # ------------------------------------------------------------------ description
+    @property
+    def dof(self) -> int:
+        return self.arm.dof
+
+    @property
+    def limits(self) -> tuple[tuple[float, float], ...]:
+        """(lower, upper) per joint (rad)."""
+        return self.arm.limits
+
+    @property
+    def velocity_limits(self) -> tuple[float, ...]:
+        """Per joint (rad/s)."""
+        return tuple(j.velocity for j in self.arm.joints)
+
+    @property
+    def chain(self) -> ArmModel:
+        """The arm's description with the current payload (ground truth)."""
+        return self.arm
+
+    def kinematics(self):
+        """Frames, axes and gravity: all a learner may know of the arm."""
+        return self._nominal.kinematics()
+
+    @property
+    def time(self) -> float:
+        return self._steps * self.physics_dt
+
+    # ------------------------------------------------------------------ state
+    def _check_state(self, q: list[float], qd: list[float]) -> None:
+        for j, (a, joint) in enumerate(zip(q, self.arm.joints, strict=True)):
+            if not joint.lower <= a <= joint.upper:
+                raise ValueError(f"q[{j}]={a!r} rad is outside joint {joint.name!r}'s limits "
+                                 f"[{joint.lower:.4g}, {joint.upper:.4g}] rad")  # fmt: skip
+        for j, w in enumerate(qd):
+            if abs(w) > MAX_JOINT_SPEED:
+                raise ValueError(f"qd[{j}]={w!r} rad/s exceeds the maximum joint speed {MAX_JOINT_SPEED} rad/s")
+
+    def reset(self, q=None, qd=None) -> torch.Tensor:
+        """Put the arm at (q, qd) (default: the rest pose, at rest); returns the measured angles."""
+        n = self.dof
+        qv = self._rest_pose() if q is None else _as_vector("q", q, n)
+        qdv = [0.0] * n if qd is None else _as_vector("qd", qd, n)
+        self._check_state(qv, qdv)
+        self._sim.reset_joints(qv, qdv)
+        self._states, self._steps, self._last_list = None, 0, [0.0] * n
+        return torch.tensor(self._quantize(qv), dtype=torch.float64)
+
+    def _read_states(self):
+        return self._states if self._states is not None else self._sim.get_states()
+
+    def _quantize(self, q: list[float]) -> list[float]:
+        res = self.encoder_resolution
+        return q if res is None else [round(a / res) * res for a in q]
+
+    def state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """True joint angles (rad) and velocities (rad/s), float64 (dof,) each."""
+        s = self._read_states()
+        return torch.tensor([x[0] for x in s], dtype=torch.float64), torch.tensor([x[1] for x in s], dtype=torch.float64)
+
+    def measure(self) -> torch.Tensor:
+        """Measured joint angles (rad), after encoder quantization, (dof,)."""
+        return torch.tensor(self._quantize([x[0] for x in self._read_states()]), dtype=torch.float64)
+
+    def measure_velocity(self) -> torch.Tensor:
+        """Measured joint velocities (rad/s), (dof,)."""
+        return torch.tensor([x[1] for x in self._read_states()], dtype=torch.float64)
+
+    def get_state(self) -> dict:
+        s = self._read_states()
+        return {"q": [x[0] for x in s], "qd": [x[1] for x in s], "steps": self._steps, "payload": self.payload,
+                "last_voltage": list(self._last_list)}  # fmt: skip
+
+    def set_state(self, state: dict) -> None:
+        if self.payload != state["payload"]:
+            self.attach_payload(state["payload"])
+        q, qd = _as_vector("state['q']", state["q"], self.dof), _as_vector("state['qd']", state["qd"], self.dof)
+        self._check_state(q, qd)
+        self._sim.reset_joints(q, qd)
+        self._states, self._steps, self._last_list = None, int(state["steps"]), list(state["last_voltage"])
+
+    @property
+    def last_voltage(self) -> torch.Tensor:
+        return torch.tensor(self._last_list, dtype=torch.float64)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, voltage) -> torch.Tensor:
+        """Hold ``voltage`` (V, (dof,)) for one control period; return the measured angles."""
+        return torch.tensor(self.step_list(_as_vector("voltage", voltage, self.dof)), dtype=torch.float64)
+
+    def step_list(self, voltage: list[float]) -> list[float]:
+        """:meth:`step` on Python floats: the fast path of the learning loop."""
+        if len(voltage) != self.dof or not all(math.isfinite(x) for x in voltage):
+            raise ValueError(f"voltage must be {self.dof} finite numbers, got {voltage!r}")
+        v = [min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True)]
+        self._last_list = v
+        return self._quantize(self._advance(v, self._n_sub))
+
+    def _advance(self, v: list[float], n_steps: int) -> list[float]:
+        sim = self._sim
+        get_states, mass, bias, set_torques, step = sim.get_states, sim.mass_matrix, sim.bias, sim.set_torques, sim.step
+        arm, gain, visc, coul = self._arrays
+        cv = gain * np.array(v)
+        iw = 1.0 / self.coulomb_width
+        zero = [0.0] * self.dof
+        states = self._read_states()
+        for _ in range(n_steps):
+            q = [st[0] for st in states]
+            w = np.array([st[1] for st in states])
+            u = cv - visc * w - coul * np.tanh(w * iw)
+            m = np.array(mass(q))
+            m[np.diag_indices_from(m)] += arm
+            x = np.linalg.solve(m, u - np.array(bias(q, w.tolist(), zero)))
+            set_torques(forces=(u - arm * x).tolist())
+            step()
+            states = get_states()
+        self._steps += n_steps
+        self._states = states
+        return [st[0] for st in states]
+
+    # ------------------------------------------------------------------ payload
+    def attach_payload(self, mass: float) -> None:
+        """A point mass (kg) at the last joint's frame origin, while running; replaces any."""
+        from felnn.plant.puma import MAX_PAYLOAD
+
+        if isinstance(mass, bool) or not isinstance(mass, (int, float)):
+            raise TypeError(f"payload mass must be a number (kg), got {mass!r}")
+        top = max(MAX_PAYLOAD, 0.2 * sum(b.mass for b in self._nominal.bodies))
+        if not (math.isfinite(mass) and 0.0 <= mass <= top):
+            raise ValueError(f"payload mass must be between 0 and {top:.3g} kg for this arm, got {mass!r}")
+        q, qd = self.state()
+        self.payload = float(mass)
+        self.arm = self._nominal.with_payload(mass) if mass else self._nominal
+        old = self._sim
+        # A fresh client: PyBullet's dynamics caches ignore changeDynamics.
+        self._sim = BulletSim(self.arm.to_urdf(), self.physics_dt, self.arm.gravity)
+        self._sim.reset_joints(q.tolist(), qd.tolist())
+        self._states = None
+        old.close()
+
+    def detach_payload(self) -> None:
+        self.attach_payload(0.0)
+
+    # ------------------------------------------------------------------ truth
+    def _tensors(self, *xs):
+        out = []
+        for x in xs:
+            t = torch.as_tensor(x, dtype=torch.float64)
+            if t.shape[-1:] != (self.dof,):
+                raise ValueError(f"expected shape (..., {self.dof}), got {tuple(t.shape)}")
+            out.append(t)
+        return torch.broadcast_tensors(*out)
+
+    def _motor_tensors(self):
+        return [torch.tensor([getattr(m, k) for m in self.motors], dtype=torch.float64)
+                for k in ("armature", "viscous", "coulomb", "gain")]  # fmt: skip
+
+    def inverse_dynamics(self, q, qd, qdd) -> torch.Tensor:
+        """Voltage (V) that realizes (q, qd, qdd) now (payload included), shapes (..., dof),
+        by Newton-Euler plus the motor model; ignores the voltage limit."""
+        q, qd, qdd = self._tensors(q, qd, qdd)
+        batch = q.shape[:-1]
+        q, qd, qdd = (x.reshape(-1, self.dof) for x in (q, qd, qdd))
+        tau = rnea(self.arm.kinematics(), torch.tensor(self.arm.dynamic_parameters()), q, qd, qdd)
+        a, b, fc, c = self._motor_tensors()
+        v = (tau + a * qdd + b * qd + fc * torch.tanh(qd / self.coulomb_width)) / c
+        return v.reshape(*batch, self.dof)
+
+    def mass_matrix(self, q) -> torch.Tensor:
+        """(A + M(q)) (..., dof, dof): the arm's mass matrix plus the armature (kg m^2)."""
+        (q,) = self._tensors(q)
+        batch = q.shape[:-1]
+        m = mass_matrix(self.arm.kinematics(), torch.tensor(self.arm.dynamic_parameters()), q.reshape(-1, self.dof))
+        m = m + torch.diag(self._motor_tensors()[0])
+        return m.reshape(*batch, self.dof, self.dof)
+
+    def basis(self):
+        """The subsystem basis of this arm: :class:`felnn.regressor.RegressorBasis` reduced
+        to base parameters per joint, built from the kinematics only."""
+        if self._basis is None:
+            from felnn.regressor import RegressorBasis
+
+            self._basis = RegressorBasis(self.kinematics(), reduce=True, sign_width=self.coulomb_width,
+                                         limits=self.limits)  # fmt: skip
+        return self._basis
+
+    def true_weights(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
+        """The exact weights of :meth:`basis` for the current payload."""
+        a, b, fc, c = self._motor_tensors()
+        w = self.basis().weights_for(torch.tensor(self.arm.dynamic_parameters()), a, b, fc, c)
+        return tuple(x.to(dtype) for x in w)
+
+    def close(self) -> None:
+        self._sim.close()
+
+    def __enter__(self) -> ArmPlant:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        sim = getattr(self, "_sim", None)
+        if sim is not None:
+            sim.close()

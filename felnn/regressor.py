@@ -1,0 +1,221 @@
+"""A numeric subsystem basis for any serial arm: the rows of its inverse-dynamics regressor.
+
+The voltage of joint j is linear in the ten inertial parameters of every link,
+[m, m cx, m cy, m cz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz] (inertia about the joint frame's
+origin, in that frame: pinocchio's order), and in its motor's armature A, viscous
+friction B and Coulomb friction Fc, all divided by the motor gain C:
+
+    C_j V_j = sum_k Y_jk(q, qd, qdd) pi_k + A_j qdd_j + B_j qd_j + Fc_j sig(qd_j).
+
+:class:`RegressorBasis` evaluates row j of that regressor, batched in torch on any
+device, and keeps for joint j only the columns that are not identically zero: the
+subsystems of joint j, like Table 1 for the PUMA. With ``reduce=True`` it keeps only a
+linearly independent set of them (the base parameters of row j), and the others' weights
+fold into theirs (:meth:`RegressorBasis.weights_for`). It needs only the arm's
+kinematics (:class:`felnn.kinematics.Kinematics`), never its masses or inertias.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from felnn.kinematics import Kinematics, forward_pass, skew
+
+__all__ = ["LINK_PARAMETERS", "MOTOR_PARAMETERS", "RegressorBasis", "joint_torque_regressor"]
+
+#: Per-link parameters, in pinocchio's column order.
+LINK_PARAMETERS = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
+#: Per-motor parameters (columns qdd_j, qd_j, sig(qd_j)).
+MOTOR_PARAMETERS = ("A", "B", "Fc")
+
+
+def _inertia_map(x: torch.Tensor) -> torch.Tensor:
+    """(B, 3) -> (B, 3, 6): I x as a linear map of [Ixx, Ixy, Iyy, Ixz, Iyz, Izz]."""
+    x1, x2, x3 = x.unbind(-1)
+    o = torch.zeros_like(x1)
+    return torch.stack(
+        [torch.stack([x1, x2, o, x3, o, o], -1), torch.stack([o, x1, x2, o, x3, o], -1),
+         torch.stack([o, o, o, x1, x2, x3], -1)], -2,
+    )  # fmt: skip
+
+
+def joint_torque_regressor(kin: Kinematics, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+    """Y (B, n, 10 n) with tau = Y @ pi, pi the links' parameters stacked in
+    :data:`LINK_PARAMETERS` order: the columns of pinocchio's
+    ``computeJointTorqueRegressor``."""
+    fw = forward_pass(kin, q, qd, qdd)
+    n, batch = kin.dof, q.shape[0]
+    rows = []
+    wrench = None  # (B, 6, 10 (n - i)): the wrench on frame i of each outer body's parameters
+    for i in range(n - 1, -1, -1):
+        w, dw, a = fw["w"][i], fw["dw"][i], fw["a"][i]
+        k = torch.zeros(batch, 6, 10, dtype=q.dtype, device=q.device)
+        k[:, :3, 0] = a
+        k[:, :3, 1:4] = skew(dw) + skew(w) @ skew(w)
+        k[:, 3:, 1:4] = -skew(a)
+        k[:, 3:, 4:] = _inertia_map(dw) + skew(w) @ _inertia_map(w)
+        if wrench is not None:
+            rot, p = fw["R"][i + 1], fw["p"][i + 1]
+            f_out = rot @ wrench[:, :3]
+            m_out = rot @ wrench[:, 3:] + skew(p) @ f_out
+            wrench = torch.cat([k, torch.cat([f_out, m_out], 1)], 2)
+        else:
+            wrench = k
+        rows.append(torch.cat([q.new_zeros(batch, 10 * i), fw["z"][i] @ wrench[:, 3:]], 1))
+    return torch.stack(rows[::-1], 1)
+
+
+class RegressorBasis:
+    """The subsystems of every joint: the regressor columns that reach it.
+
+    Args:
+        kinematics: The arm's kinematics (``plant.kinematics()``; no inertia needed).
+        friction: Include the motor columns (A, B, Fc per joint).
+        sign_width: Width of the smooth Coulomb sign tanh(qd / w) (rad/s).
+        reduce: Keep only linearly independent columns per joint (base parameters).
+        limits: (lower, upper) per joint to draw the probing states from; default
+            [-pi, pi] (an infinite limit is clipped to that too).
+        samples: States used to find the zero and dependent columns.
+        tolerance: Relative size below which a column counts as zero or dependent.
+
+    Attributes:
+        sizes: Subsystems per joint.
+        names: Per joint, the parameter each kept column multiplies (``"Izz3"``,
+            ``"A2"``), or with ``reduce`` the parameter its combination is led by.
+        columns: Per joint, the kept columns' indices into the full parameter vector
+            (10 per link, then A, B, Fc per motor).
+        combinations: Per joint, (sizes[j], 13 n) float64: the base weights are
+            ``combinations[j] @ full_parameters`` (the identity rows without ``reduce``).
+    """
+
+    def __init__(
+        self,
+        kinematics: Kinematics,
+        *,
+        friction: bool = True,
+        sign_width: float = 0.05,
+        reduce: bool = False,
+        limits=None,
+        samples: int = 256,
+        tolerance: float = 1e-9,
+    ) -> None:
+        if not isinstance(kinematics, Kinematics):
+            raise TypeError(f"kinematics must be a felnn.kinematics.Kinematics, got {type(kinematics).__name__}")
+        if not sign_width > 0:
+            raise ValueError(f"sign_width must be positive, got {sign_width!r}")
+        self.kinematics = kinematics
+        self.friction = bool(friction)
+        self.sign_width = float(sign_width)
+        self.reduce = bool(reduce)
+        n = kinematics.dof
+        self._n = n
+        names = [f"{p}{i + 1}" for i in range(n) for p in LINK_PARAMETERS]
+        if self.friction:
+            names += [f"{p}{j + 1}" for j in range(n) for p in MOTOR_PARAMETERS]
+        self.parameter_names = tuple(names)
+        y = self._full(*self._probe(limits, samples))
+        self.columns, self.combinations = [], []
+        for j in range(n):
+            cols, comb = _independent_columns(y[:, j, :], tolerance, self.reduce)
+            self.columns.append(tuple(cols))
+            self.combinations.append(comb)
+        self.columns = tuple(self.columns)
+        self.sizes = tuple(len(c) for c in self.columns)
+        self.names = tuple(tuple(self.parameter_names[k] for k in cols) for cols in self.columns)
+        self._index: dict = {}
+
+    def _probe(self, limits, samples: int):
+        n = self._n
+        gen = torch.Generator().manual_seed(0)
+        lo = torch.full((n,), -torch.pi, dtype=torch.float64)
+        hi = torch.full((n,), torch.pi, dtype=torch.float64)
+        if limits is not None:
+            for j, (a, b) in enumerate(limits):
+                lo[j], hi[j] = max(float(a), -torch.pi), min(float(b), torch.pi)
+        q = lo + (hi - lo) * torch.rand(samples, n, generator=gen, dtype=torch.float64)
+        qd = torch.randn(samples, n, generator=gen, dtype=torch.float64)
+        qdd = torch.randn(samples, n, generator=gen, dtype=torch.float64)
+        return q, qd, qdd
+
+    @property
+    def n_joints(self) -> int:
+        return self._n
+
+    def _full(self, q, qd, qdd) -> torch.Tensor:
+        """(B, n, 13 n) (10 n without friction): the whole regressor in volts x C."""
+        y = joint_torque_regressor(self.kinematics, q, qd, qdd)
+        if not self.friction:
+            return y
+        n = self._n
+        motor = q.new_zeros(q.shape[0], n, 3 * n)
+        idx = torch.arange(n, device=q.device)
+        motor[:, idx, 3 * idx] = qdd
+        motor[:, idx, 3 * idx + 1] = qd
+        motor[:, idx, 3 * idx + 2] = torch.tanh(qd / self.sign_width)
+        return torch.cat([y, motor], 2)
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Subsystem outputs per joint, shapes (..., sizes[j]), from states (..., n)."""
+        n = self._n
+        for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+            if x.shape[-1:] != (n,):
+                raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
+        q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
+        batch = q.shape[:-1]
+        y = self._full(*(x.reshape(-1, n) for x in (q, qd, qdd)))
+        key = y.device
+        if key not in self._index:
+            self._index[key] = [torch.tensor(c, dtype=torch.long, device=key) for c in self.columns]
+        return tuple(y[:, j, idx].reshape(*batch, len(idx)) for j, idx in enumerate(self._index[key]))
+
+    def weights_for(self, parameters, armature=None, viscous=None, coulomb=None, gain=None) -> tuple[torch.Tensor, ...]:
+        """The weight vectors that make ``basis(q, qd, qdd)[j] @ w[j]`` joint j's voltage.
+
+        Args:
+            parameters: (n, 10) link parameters (:data:`LINK_PARAMETERS` order).
+            armature, viscous, coulomb: Per-joint motor parameters (n,) (joint side,
+                N m s^2, N m s, N m); needed with ``friction``.
+            gain: Per-joint motor gain C (N m per V), (n,); default 1 (torque).
+
+        Returns:
+            One float64 tensor of shape (sizes[j],) per joint.
+        """
+        n = self._n
+        full = [torch.as_tensor(parameters, dtype=torch.float64).reshape(n * 10)]
+        if self.friction:
+            motors = torch.stack([torch.as_tensor(x, dtype=torch.float64).reshape(n)
+                                  for x in (armature, viscous, coulomb)], 1)  # fmt: skip
+            full.append(motors.reshape(3 * n))
+        pi = torch.cat(full)
+        c = torch.ones(n, dtype=torch.float64) if gain is None else torch.as_tensor(gain, dtype=torch.float64)
+        return tuple(comb @ pi / c[j] for j, comb in enumerate(self.combinations))
+
+    def __repr__(self) -> str:
+        return f"RegressorBasis(sizes={self.sizes}, reduce={self.reduce})"
+
+
+def _independent_columns(y: torch.Tensor, tolerance: float, reduce: bool) -> tuple[list[int], torch.Tensor]:
+    """Columns of y (S, K) that are not identically zero, or with ``reduce`` a linearly
+    independent subset, and the (r, K) map from all parameters to the kept weights."""
+    scale = y.abs().amax(0)
+    nonzero = [k for k in range(y.shape[1]) if scale[k] > tolerance * float(scale.max())]
+    big = y.shape[1]
+    if not reduce:
+        comb = torch.zeros(len(nonzero), big, dtype=torch.float64)
+        comb[range(len(nonzero)), nonzero] = 1.0
+        return nonzero, comb
+    kept: list[int] = []
+    basis = torch.zeros(y.shape[0], 0, dtype=torch.float64)
+    for k in nonzero:
+        col = y[:, k] / scale[k]
+        if basis.shape[1]:
+            col = col - basis @ (basis.T @ col)
+            col = col - basis @ (basis.T @ col)
+        norm = col.norm()
+        if norm > 1e-6:
+            kept.append(k)
+            basis = torch.cat([basis, (col / norm)[:, None]], 1)
+    # Every column in terms of the kept ones: y[:, all] = y[:, kept] @ beta.
+    beta = torch.linalg.lstsq(y[:, kept], y).solution
+    beta[beta.abs() < 1e-10] = 0.0
+    return kept, beta
