@@ -13,6 +13,16 @@ __version__ = "0.1.0"
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
+    "condition_numbers": "felnn.trajectory",
+    "design_pattern": "felnn.trajectory",
+    "Kinematics": "felnn.kinematics",
+    "regressor_basis": "felnn.regressor",
+    "RegressorBasis": "felnn.regressor",
+    "ROBOTS": "felnn.plant",
+    "URDFError": "felnn.plant",
+    "load_urdf": "felnn.plant",
+    "JointMotor": "felnn.plant",
+    "ArmPlant": "felnn.plant",
     "AblationConfig": "felnn.ablation",
     "BasisInverseDynamics": "felnn.models",
     "ComputedTorque": "felnn.baselines",
@@ -52,14 +62,18 @@ _EXPORTS = {
 
 __all__ = [
     "MODELS",
+    "ROBOTS",
     "RULES",
     "AblationConfig",
+    "ArmPlant",
     "BasisInverseDynamics",
     "ComputedTorque",
     "ExperimentConfig",
     "FELController",
     "FELOptimizer",
     "History",
+    "JointMotor",
+    "Kinematics",
     "LinkParams",
     "MLPInverseDynamics",
     "MotorParams",
@@ -68,17 +82,23 @@ __all__ = [
     "Puma260Params",
     "PumaPlant",
     "RLSOptimizer",
+    "RegressorBasis",
     "SymbolicBasis",
     "Table1Basis",
     "Trajectory",
+    "URDFError",
+    "condition_numbers",
+    "design_pattern",
     "direct_inverse_learning",
     "exciting_pattern",
     "fel_backward",
+    "load_urdf",
     "make_learning_rule",
     "make_model",
     "make_optimizer",
     "multisine",
     "random_multisine",
+    "regressor_basis",
     "run",
     "run_ablation",
     "run_experiment",
@@ -112,13 +132,27 @@ if TYPE_CHECKING:  # static tools see the real imports
     from felnn.control import FELController, PDController
     from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
     from felnn.features import table1_features
+    from felnn.kinematics import Kinematics
     from felnn.learning import History, run
     from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
     from felnn.optim import RULES, FELOptimizer, NLMSOptimizer, RLSOptimizer, fel_backward, make_optimizer
-    from felnn.plant import LinkParams, MotorParams, Puma260Params, PumaPlant
+    from felnn.plant import (
+        ROBOTS,
+        ArmPlant,
+        JointMotor,
+        LinkParams,
+        MotorParams,
+        Puma260Params,
+        PumaPlant,
+        URDFError,
+        load_urdf,
+    )
+    from felnn.regressor import RegressorBasis, regressor_basis
     from felnn.symbolic import SymbolicBasis, symbolic_basis
     from felnn.trajectory import (
         Trajectory,
+        condition_numbers,
+        design_pattern,
         exciting_pattern,
         multisine,
         random_multisine,

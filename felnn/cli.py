@@ -57,6 +57,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--name", help="run name (default: the preset)")
     r.add_argument("--model", choices=("basis", "mlp"))
     r.add_argument("--tau", type=_tau, help="time constant (s) or 'table2'")
+    r.add_argument(
+        "--robot", help="puma (default), iiwa, panda, or the path of a serial URDF; other arms use PD gains from "
+        "PDController.for_plant and patterns designed for them"
+    )  # fmt: skip
     r.add_argument("--rule", choices=CONFIG_RULES, help="learning rule (default paper)")
     r.add_argument("--train", choices=("training", "exciting", "test"), help="training trajectory")
     r.add_argument(
@@ -119,7 +123,7 @@ def _run(args) -> int:
     from felnn.experiments import RunInterrupted, run_experiment
 
     overrides = _given(args, ("repetitions", "logdir", "name", "model", "tau", "rule", "train", "seed",
-                              "payload_at", "checkpoint_every"))  # fmt: skip
+                              "payload_at", "checkpoint_every", "robot"))  # fmt: skip
     try:
         for key, text in args.set:
             overrides[key] = ExperimentConfig.parse_value(key, text)

@@ -21,6 +21,7 @@ from pathlib import Path
 # The config is harness-side: it may know the plant's limits (the learner may not).
 from felnn.control import MAX_GAIN
 from felnn.plant.puma import MAX_CONTROL_DT, MAX_PAYLOAD, MAX_SUBSTEPS
+from felnn.trajectory import PATTERN_PERIOD as ARM_PATTERN_PERIOD
 
 __all__ = [
     "CONFIG_RULES",
@@ -59,6 +60,10 @@ PATTERN_PERIODS = {"training": 6.0, "test": 6.0, "exciting": 6.0}
 
 #: Fields that do not change a run's numbers: where it is written and what is drawn.
 IDENTITY_EXCLUDED = frozenset({"name", "logdir", "figures", "checkpoint_every"})
+
+#: On an arm other than the PUMA: the time constant of the paper's rule where a preset
+#: says Table 2 (s).
+ARM_TAU = 1000.0
 
 #: The paper's experiments (section 4).
 PRESETS = {
@@ -144,8 +149,13 @@ class ExperimentConfig:
 
     Attributes:
         name: Run name, a plain folder name; outputs go to ``<logdir>/<name>``.
-        kp: Proportional gain (V/rad), >= 0.
-        kd: Derivative gain (V s/rad), >= 0.
+        robot: ``"puma"`` (the paper's arm, :class:`felnn.PumaPlant`), a named robot of
+            :data:`felnn.plant.ROBOTS` (``"iiwa"``, ``"panda"``), or the path of a serial
+            URDF (:class:`felnn.ArmPlant`). Other arms train on
+            ``felnn.exciting_pattern(plant)`` and test on ``felnn.test_pattern(plant)``.
+        kp: Proportional gain (V/rad), >= 0, or ``"auto"``: per joint from
+            :meth:`felnn.PDController.for_plant`.
+        kd: Derivative gain (V s/rad), >= 0, or ``"auto"``.
         tau: Learning time constant (s): a positive number, ``"table2"``, or per-joint
             lists of positive numbers.
         repetitions: Repetitions of the training pattern (300 = 30 minutes of the 6 s one).
@@ -180,8 +190,9 @@ class ExperimentConfig:
     """
 
     name: str = "exp1"
-    kp: float = 60.0
-    kd: float = 1.2
+    robot: str = "puma"
+    kp: float | str = 60.0
+    kd: float | str = 1.2
     tau: float | str | list = 1000.0
     repetitions: int = 300
     payload_at: int | None = None
@@ -216,8 +227,10 @@ class ExperimentConfig:
         check_run_name(self.name)
         if not isinstance(self.logdir, str) or not self.logdir or "\0" in self.logdir:
             raise InvalidConfigError(f"logdir must be a non-empty path, got {self.logdir!r}")
-        _number("kp", self.kp, strict=False, high=MAX_GAIN)
-        _number("kd", self.kd, strict=False, high=MAX_GAIN)
+        self._check_robot()
+        for name in ("kp", "kd"):
+            if getattr(self, name) != "auto":
+                _number(name, getattr(self, name), strict=False, high=MAX_GAIN)
         self._check_tau()
         _integer("repetitions", self.repetitions, low=1)
         if self.payload_at is not None:
@@ -256,8 +269,9 @@ class ExperimentConfig:
                 f"control_dt={self.control_dt!r} / physics_dt={self.physics_dt!r} gives {n_sub} physics steps per "
                 f"control period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
             )
+        periods = PATTERN_PERIODS if self.robot == "puma" else dict.fromkeys(TRAJECTORIES, ARM_PATTERN_PERIOD)
         for name in (self.train, self.test):
-            period = PATTERN_PERIODS.get(name)
+            period = periods.get(name)
             if period is not None and abs(round(period / self.control_dt) * self.control_dt - period) > 1e-6 * period:
                 raise InvalidConfigError(
                     f"control_dt={self.control_dt!r} must divide the {period:g} s of the {name!r} pattern"
@@ -265,6 +279,21 @@ class ExperimentConfig:
         _integer("feedback_delay", self.feedback_delay, low=0, high=10_000)
         _choice("velocity", self.velocity, _VELOCITY_SOURCES)
         _boolean("figures", self.figures)
+
+    def _check_robot(self) -> None:
+        from felnn.plant import ROBOTS
+
+        robot = self.robot
+        if not isinstance(robot, str) or not robot:
+            raise InvalidConfigError(f"robot must be 'puma', one of {sorted(ROBOTS)} or a URDF path, got {robot!r}")
+        if robot != "puma" and robot not in ROBOTS and not Path(robot).is_file():
+            raise InvalidConfigError(
+                f"robot must be 'puma', one of {sorted(ROBOTS)} or the path of a URDF file, got {robot!r}"
+            )
+        if robot != "puma" and self.tau == "table2":
+            raise InvalidConfigError(
+                f"tau='table2' holds the PUMA's 43 time constants; give a number for robot={robot!r}"
+            )
 
     def _check_tau(self) -> None:
         tau = self.tau
@@ -283,7 +312,7 @@ class ExperimentConfig:
             for t in row:
                 if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
                     raise InvalidConfigError(f"tau for joint {j + 1} must be positive numbers, got tau={tau!r}")
-        if self.model == "basis" and [len(r) for r in tau] != [len(r) for r in TABLE2_TAU]:
+        if self.model == "basis" and self.robot == "puma" and [len(r) for r in tau] != [len(r) for r in TABLE2_TAU]:
             raise InvalidConfigError(
                 f"tau has {[len(r) for r in tau]} entries per joint, the basis model has "
                 f"{[len(r) for r in TABLE2_TAU]} (Table 1), got tau={tau!r}"
@@ -292,10 +321,20 @@ class ExperimentConfig:
     @classmethod
     def preset(cls, preset: str, /, **overrides) -> ExperimentConfig:
         """The paper's experiments (:data:`PRESETS`), with optional overrides
-        (including ``name``, the run's output folder)."""
+        (including ``name``, the run's output folder).
+
+        The PUMA's gains and Table 2 do not fit another arm: with ``robot`` other than
+        ``"puma"`` the preset's gains become ``"auto"`` and a ``"table2"`` tau becomes
+        ``ARM_TAU`` seconds, unless given.
+        """
         if preset not in PRESETS:
             raise InvalidConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-        return cls.from_dict({**PRESETS[preset], **overrides})
+        values = dict(PRESETS[preset])
+        if overrides.get("robot", "puma") != "puma":
+            values.update(kp="auto", kd="auto")
+            if values.get("tau") == "table2":
+                values["tau"] = ARM_TAU
+        return cls.from_dict({**values, **overrides})
 
     @classmethod
     def from_dict(cls, values: dict) -> ExperimentConfig:
@@ -328,6 +367,8 @@ class ExperimentConfig:
             if raw.lower() not in words:
                 raise InvalidConfigError(f"{key} must be true or false, got {text!r}")
             return words[raw.lower()]
+        if str in kinds and float in kinds and not re.fullmatch(r"[-+0-9.eE]+|inf|nan", raw, re.IGNORECASE):
+            return text
         if list in kinds and raw.startswith("["):
             try:
                 return json.loads(raw)

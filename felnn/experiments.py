@@ -68,16 +68,42 @@ def _seed(seed: int) -> None:
 
 def _make_plant(config: ExperimentConfig):
     # Imported here: only the experiment harness (not the learner) touches the plant.
-    from felnn.plant import PumaPlant
+    from felnn.plant import ROBOTS, ArmPlant, PumaPlant
 
-    return PumaPlant(physics_dt=config.physics_dt, control_dt=config.control_dt)
+    if config.robot == "puma":
+        return PumaPlant(physics_dt=config.physics_dt, control_dt=config.control_dt)
+    if config.robot in ROBOTS:
+        return ArmPlant.preset(config.robot, physics_dt=config.physics_dt, control_dt=config.control_dt)
+    return ArmPlant(config.robot, physics_dt=config.physics_dt, control_dt=config.control_dt)
 
 
-def make_model_for(config: ExperimentConfig):
-    """The (fresh, untrained) model that ``config.model`` names."""
+def make_model_for(config: ExperimentConfig, plant=None):
+    """The (fresh, untrained) model that ``config.model`` names; on another robot than
+    the PUMA the basis is ``plant.basis()`` (the arm's regressor, from its kinematics)."""
+    n = 3 if plant is None else plant.dof
     if config.model == "mlp":
-        return make_model("mlp", hidden=config.mlp_hidden)
+        return make_model("mlp", hidden=config.mlp_hidden, n_joints=n)
+    if config.robot != "puma":
+        return make_model("basis", basis=plant.basis())
     return make_model("basis")
+
+
+def _trajectory(name: str, config: ExperimentConfig, plant) -> Trajectory:
+    """A named pattern: the paper's on the PUMA; on another arm, designed for it
+    (``"training"`` and ``"exciting"`` are then both :func:`felnn.exciting_pattern`)."""
+    if config.robot == "puma":
+        return _TRAJECTORIES[name](config.control_dt)
+    return test_pattern(plant) if name == "test" else exciting_pattern(plant)
+
+
+def _feedback(config: ExperimentConfig, plant) -> PDController:
+    """The PD loop of ``config``; a gain of ``"auto"`` comes from :meth:`PDController.for_plant`."""
+    kp, kd = config.kp, config.kd
+    if "auto" in (kp, kd):
+        auto = PDController.for_plant(plant, velocity=config.velocity)
+        kp = auto.kp if kp == "auto" else kp
+        kd = auto.kd if kd == "auto" else kd
+    return PDController(kp, kd, config.control_dt, n_joints=plant.dof, velocity=config.velocity)
 
 
 def evaluate(model, trajectory: Trajectory, config: ExperimentConfig, payload: float = 0.0) -> History:
@@ -86,7 +112,7 @@ def evaluate(model, trajectory: Trajectory, config: ExperimentConfig, payload: f
     try:
         if payload:
             plant.attach_payload(payload)
-        pd = PDController(config.kp, config.kd, config.control_dt, velocity=config.velocity)
+        pd = _feedback(config, plant)
         ctrl = FELController(model, pd, config.feedback_delay)
         return run(plant, model, pd, trajectory, 1, None, controller=ctrl, keep_traces=(0,))
     finally:
@@ -264,13 +290,13 @@ def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: boo
     ckpt_path = out / "checkpoint.pt"
     ck = _resume(ckpt_path, config) if resume else None
     _seed(config.seed)
-    train = _TRAJECTORIES[config.train](config.control_dt)
-    test = _TRAJECTORIES[config.test](config.control_dt) if config.test else None
     plant = _make_plant(config)
     try:
-        model = make_model_for(config)
+        train = _trajectory(config.train, config, plant)
+        test = _trajectory(config.test, config, plant) if config.test else None
+        model = make_model_for(config, plant)
         optimizer = make_learning_rule(config, model, train)
-        pd = PDController(config.kp, config.kd, config.control_dt, n_joints=plant.dof, velocity=config.velocity)
+        pd = _feedback(config, plant)
         ctrl = FELController(model, pd, config.feedback_delay)
         history = History.for_joints(train.n_joints)
         start, fixed = 0, {"config": config.to_dict(), "before_test": None}

@@ -14,8 +14,6 @@ from felnn.storage import atomic_savefig
 
 __all__ = ["add_to_writer", "experiment_figures", "fig7", "trajectory_figure"]
 
-_JOINTS = ("joint 1", "joint 2", "joint 3")
-
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
@@ -36,7 +34,7 @@ def trajectory_figure(
     for ax, tr, label in ((axes[0], traces_before, labels[0]), (axes[1], traces_after, labels[1])):
         t = tr["t"]
         for j in range(tr["q"].shape[1]):
-            (line,) = ax.plot(t, tr["q"][:, j], label=f"{_JOINTS[j]}")
+            (line,) = ax.plot(t, tr["q"][:, j], label=f"joint {j + 1}")
             ax.plot(t, tr["q_desired"][:, j], "-.", color=line.get_color(), lw=1)
         ax.set_title(label)
         ax.set_xlabel("time (s)")

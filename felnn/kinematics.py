@@ -36,7 +36,9 @@ class Kinematics:
 
     def __post_init__(self) -> None:
         if len(self.origins) != len(self.axes) or not self.axes:
-            raise ValueError(f"origins and axes must give one entry per joint, got {len(self.origins)} and {len(self.axes)}")
+            raise ValueError(
+                f"origins and axes must give one entry per joint, got {len(self.origins)} and {len(self.axes)}"
+            )
 
     @property
     def dof(self) -> int:

@@ -21,7 +21,7 @@ import torch
 
 from felnn.kinematics import Kinematics, forward_pass, skew
 
-__all__ = ["LINK_PARAMETERS", "MOTOR_PARAMETERS", "RegressorBasis", "joint_torque_regressor"]
+__all__ = ["LINK_PARAMETERS", "MOTOR_PARAMETERS", "RegressorBasis", "joint_torque_regressor", "regressor_basis"]
 
 #: Per-link parameters, in pinocchio's column order.
 LINK_PARAMETERS = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
@@ -113,12 +113,19 @@ class RegressorBasis:
         if self.friction:
             names += [f"{p}{j + 1}" for j in range(n) for p in MOTOR_PARAMETERS]
         self.parameter_names = tuple(names)
-        y = self._full(*self._probe(limits, samples))
         self.columns, self.combinations = [], []
-        for j in range(n):
-            cols, comb = _independent_columns(y[:, j, :], tolerance, self.reduce)
-            self.columns.append(tuple(cols))
-            self.combinations.append(comb)
+        # One thread: multi-threaded BLAS and LAPACK may split their sums differently from
+        # call to call, and the combinations must be the same numbers every time.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            y = self._full(*self._probe(limits, samples))
+            for j in range(n):
+                cols, comb = _independent_columns(y[:, j, :], tolerance, self.reduce)
+                self.columns.append(tuple(cols))
+                self.combinations.append(comb)
+        finally:
+            torch.set_num_threads(threads)
         self.columns = tuple(self.columns)
         self.sizes = tuple(len(c) for c in self.columns)
         self.names = tuple(tuple(self.parameter_names[k] for k in cols) for cols in self.columns)
@@ -215,7 +222,31 @@ def _independent_columns(y: torch.Tensor, tolerance: float, reduce: bool) -> tup
         if norm > 1e-6:
             kept.append(k)
             basis = torch.cat([basis, (col / norm)[:, None]], 1)
-    # Every column in terms of the kept ones: y[:, all] = y[:, kept] @ beta.
-    beta = torch.linalg.lstsq(y[:, kept], y).solution
-    beta[beta.abs() < 1e-10] = 0.0
+    # Every column in terms of the kept ones, y[:, all] = y[:, kept] @ beta, by the normal
+    # equations of the scaled kept columns (well conditioned over random states), which
+    # unlike LAPACK's least squares give the same bits on every call.
+    s = scale[kept]
+    yk = y[:, kept] / s
+    beta = torch.linalg.solve(yk.T @ yk, yk.T @ y) / s[:, None]
+    beta[beta.abs() < 1e-12] = 0.0
     return kept, beta
+
+
+def regressor_basis(arm, *, reduce: bool = True, friction: bool = True, sign_width: float | None = None, **kwargs):
+    """The :class:`RegressorBasis` of an arm: a plant with ``kinematics()`` (such as
+    :class:`felnn.ArmPlant`), an :class:`~felnn.plant.arm.ArmModel`, or a
+    :class:`~felnn.kinematics.Kinematics`. Only the kinematics is read.
+
+    Args:
+        arm: The arm.
+        reduce: Keep only identifiable (base) parameter combinations per joint.
+        friction: Include the motor columns (A, B, Fc).
+        sign_width: Width of the smooth Coulomb sign (rad/s); default the plant's, else 0.05.
+        **kwargs: Passed to :class:`RegressorBasis` (``limits``, ``samples``, ``tolerance``).
+    """
+    kin = arm if isinstance(arm, Kinematics) else arm.kinematics()
+    if sign_width is None:
+        sign_width = getattr(arm, "coulomb_width", 0.05)
+    if "limits" not in kwargs and hasattr(arm, "limits"):
+        kwargs["limits"] = arm.limits
+    return RegressorBasis(kin, reduce=reduce, friction=friction, sign_width=sign_width, **kwargs)

@@ -210,9 +210,20 @@ def training_pattern(dt: float = 0.01) -> Trajectory:
     )
 
 
-def test_pattern(dt: float = 0.01) -> Trajectory:
-    """The default test movement: a different shape, about twice as fast (3 s period,
-    shown twice in 6 s; RMS joint speeds 1.8-1.9 times the training pattern's)."""
+def test_pattern(dt=0.01) -> Trajectory:
+    """The test movement: a different shape, about twice as fast as the training one.
+
+    ``test_pattern()`` (or a dt) is the paper's 3-joint one: a 3 s period shown twice in
+    6 s, RMS joint speeds 1.8-1.9 times the training pattern's. ``test_pattern(plant)``
+    for any other arm (anything with ``dof``, ``limits``, ``control_dt`` and ``basis``)
+    is another :func:`design_pattern` movement with half the period and twice the RMS
+    joint speeds of :func:`exciting_pattern` ``(plant)``.
+    """
+    if _is_plant(dt):
+        plant = dt
+        if plant.dof == 3 and hasattr(plant, "params"):
+            return test_pattern(plant.control_dt)
+        return _arm_patterns(plant)[1]
     return multisine(
         centre=(0.3, 0.5, 1.0),
         amplitudes=((0.7, 0.25), (0.5, 0.25, 0.1), (0.5, 0.25)),
@@ -223,7 +234,7 @@ def test_pattern(dt: float = 0.01) -> Trajectory:
     )
 
 
-def exciting_pattern(dt: float = 0.01, dof: int = 3) -> Trajectory:
+def exciting_pattern(dt=0.01, dof: int = 3) -> Trajectory:
     """A persistently exciting movement for identifying the weights.
 
     ``dof=3``: 6 s, four harmonics per joint with larger swings of joints 2 and 3 than
@@ -235,11 +246,137 @@ def exciting_pattern(dt: float = 0.01, dof: int = 3) -> Trajectory:
     ``dof=6``: 12 s, five harmonics per joint, from the same search over the 160 merged
     generated subsystems of ``PumaPlant(dof=6).basis()`` (``--dof 6``; see the README
     for its condition numbers), within the joint limits and 8 V.
+
+    ``exciting_pattern(plant)``: the PUMA's own pattern for a :class:`felnn.PumaPlant`,
+    else :func:`design_pattern` ``(plant)`` for any arm.
     """
+    if _is_plant(dt):
+        plant = dt
+        if hasattr(plant, "params") and plant.dof in _EXCITING:
+            return exciting_pattern(plant.control_dt, plant.dof)
+        return _arm_patterns(plant)[0]
     if dof not in _EXCITING:
         raise ValueError(f"dof must be 3 or 6, got {dof!r}")
     p = _EXCITING[dof]
     return multisine(p["centre"], p["amplitudes"], p["phases"], period=p["period"], duration=p["period"], dt=dt)
+
+
+def _is_plant(x) -> bool:
+    return all(hasattr(x, k) for k in ("dof", "limits", "control_dt", "basis"))
+
+
+def condition_numbers(basis, trajectory: Trajectory) -> list[float]:
+    """Per joint, the condition number of the RMS-normalized regressor Gram matrix of
+    ``basis`` over ``trajectory``: how well the movement excites every subsystem."""
+    out = []
+    for f in basis(trajectory.q, trajectory.qd, trajectory.qdd):
+        rms = f.square().mean(0).sqrt()
+        z = f / torch.where(rms > 0, rms, torch.ones_like(rms))
+        eig = torch.linalg.eigvalsh(z.T @ z / len(z))
+        out.append((eig[-1] / eig[0].clamp_min(1e-300)).item())
+    return out
+
+
+#: Design targets of :func:`design_pattern`.
+PATTERN_PERIOD = 12.0
+PATTERN_HARMONICS = 6
+PATTERN_RMS_SPEED = 1.0  # rad/s, at most; and at most this share of the velocity limit:
+PATTERN_SPEED_SHARE = 0.2
+PATTERN_RANGE_SHARE = 0.8  # of each joint's half range, at most, from its centre
+PATTERN_PEAK_SHARE = 0.9  # of the velocity limit, at most, at any instant
+
+
+def design_pattern(
+    plant,
+    *,
+    seed: int = 0,
+    candidates: int = 24,
+    period: float = PATTERN_PERIOD,
+    rms_speed=None,
+    dt: float | None = None,
+) -> Trajectory:
+    """A persistently exciting multisine for any arm, inside its joint and speed limits.
+
+    Each candidate is a ``period`` s multisine of ``PATTERN_HARMONICS`` harmonics per
+    joint with random phases and amplitudes falling as 1/h, centred mid-range, scaled
+    to an RMS speed of ``rms_speed`` (default min(PATTERN_RMS_SPEED,
+    PATTERN_SPEED_SHARE x the velocity limit) rad/s per joint), and shrunk, if need be,
+    to stay within PATTERN_RANGE_SHARE of each joint's half range and below
+    PATTERN_PEAK_SHARE of its velocity limit at every instant. The candidate whose
+    worst joint has the smallest :func:`condition_numbers` of ``plant.basis()`` wins.
+    It reads only the limits and the basis (kinematics), never the dynamics. The
+    result lasts ``PATTERN_PERIOD`` s (a shorter period repeats within it).
+
+    Args:
+        plant: Anything with ``dof``, ``limits``, ``control_dt`` and ``basis()``
+            (``velocity_limits`` too, if it has them).
+        seed: Seed of the search (the same seed gives the same movement).
+        candidates: How many multisines to try (1: no search, the basis is not used).
+        period: Base period (s); PATTERN_PERIOD must be a whole number of periods.
+        rms_speed: Target RMS speed per joint (rad/s), or None for the default.
+        dt: Sample period (default ``plant.control_dt``).
+    """
+    if not (isinstance(candidates, int) and candidates > 0):
+        raise ValueError(f"candidates must be a positive integer, got {candidates!r}")
+    repeats = PATTERN_PERIOD / period if isinstance(period, (int, float)) and period > 0 else 0.0
+    if not (repeats >= 1 and abs(repeats - round(repeats)) < 1e-9):
+        raise ValueError(f"period must divide {PATTERN_PERIOD} s, got {period!r}")
+    n = plant.dof
+    dt = plant.control_dt if dt is None else dt
+    vel = list(getattr(plant, "velocity_limits", [math.inf] * n))
+    lo = [max(a, -math.pi) for a, _ in plant.limits]
+    hi = [min(b, math.pi) for _, b in plant.limits]
+    centre = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+    reach = [PATTERN_RANGE_SHARE * (b - a) / 2 for a, b in zip(lo, hi, strict=True)]
+    speeds = [min(PATTERN_RMS_SPEED, PATTERN_SPEED_SHARE * v) for v in vel] if rms_speed is None else list(rms_speed)
+    if len(speeds) != n or not all(math.isfinite(v) and v > 0 for v in speeds):
+        raise ValueError(f"rms_speed must be {n} positive numbers, got {rms_speed!r}")
+    gen = torch.Generator().manual_seed(seed)
+    basis = plant.basis() if candidates > 1 else None
+    best = None
+    for _ in range(candidates):
+        u = torch.rand(n, 2 * PATTERN_HARMONICS, generator=gen, dtype=torch.float64).tolist()
+        amps, phases = [], []
+        for j in range(n):
+            raw = [(0.5 + u[j][h]) / (h + 1) for h in range(PATTERN_HARMONICS)]
+            a = rms_scaled_amplitudes(raw, speeds[j], period)
+            shrink = min(1.0, reach[j] / sum(a))
+            amps.append([x * shrink for x in a])
+            phases.append([2 * math.pi * u[j][PATTERN_HARMONICS + h] for h in range(PATTERN_HARMONICS)])
+        traj = multisine(centre, amps, phases, period, PATTERN_PERIOD, dt)
+        peak = traj.qd.abs().amax(0).tolist()
+        slow = [min(1.0, PATTERN_PEAK_SHARE * v / p) if p > 0 else 1.0 for v, p in zip(vel, peak, strict=True)]
+        if min(slow) < 1.0:  # the peak speed, not only the RMS, stays inside the limit
+            amps = [[x * k for x in row] for row, k in zip(amps, slow, strict=True)]
+            traj = multisine(centre, amps, phases, period, PATTERN_PERIOD, dt)
+        score = max(condition_numbers(basis, traj)) if basis is not None else 0.0
+        if best is None or score < best[0]:
+            best = (score, traj)
+    return best[1]
+
+
+def _arm_patterns(plant) -> tuple[Trajectory, Trajectory]:
+    """(exciting, test) of an arm, designed once per arm description."""
+    key = (repr(plant.kinematics()) if hasattr(plant, "kinematics") else id(plant), tuple(plant.limits),
+           tuple(getattr(plant, "velocity_limits", ())), plant.control_dt)  # fmt: skip
+    if key not in _DESIGNS:
+        exciting = design_pattern(plant)
+        # Another movement (seed) at twice the exciting one's speed: half the period,
+        # twice the RMS speed of each joint, so the same reach.
+        target = 2 * exciting.qd.square().mean(0).sqrt()
+        best = None
+        for seed in range(101, 201):  # the first shape that fits the reach at full speed
+            test = design_pattern(plant, seed=seed, candidates=1, period=PATTERN_PERIOD / 2, rms_speed=target.tolist())
+            ratio = (test.qd.square().mean(0).sqrt() / target).min().item()
+            if best is None or ratio > best[0]:
+                best = (ratio, test)
+            if ratio > 0.97:
+                break
+        _DESIGNS[key] = (exciting, best[1])
+    return _DESIGNS[key]
+
+
+_DESIGNS: dict = {}
 
 
 def rms_scaled_amplitudes(raw: Sequence[float], rms_speed: float, period: float) -> list[float]:

@@ -137,8 +137,10 @@ class ArmModel:
         """A URDF of just this serial chain (one link per body, inertia in principal axes):
         what the simulator loads, so that it and the ground truth describe one arm."""
         # The base is fixed: its inertial only keeps PyBullet from inventing one.
-        base = ('  <link name="base">\n    <inertial>\n      <mass value="1.0"/>\n'
-                '      <inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>\n    </inertial>\n  </link>\n')
+        base = (
+            '  <link name="base">\n    <inertial>\n      <mass value="1.0"/>\n'
+            '      <inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>\n    </inertial>\n  </link>\n'
+        )
         parts = [f'<?xml version="1.0"?>\n<robot name="{self.name}">\n{base}']
         parent = "base"
         for i, (j, b) in enumerate(zip(self.joints, self.bodies, strict=True)):
@@ -286,7 +288,12 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
             if all(j.type in ("revolute", "continuous", "fixed") for j in chain):
                 scored.append((sum(j.type != "fixed" for j in chain), leaf, chain))
         if not scored:
-            raise URDFError(f"{path}: no path from {root!r} to a leaf holds only revolute and fixed joints")
+            bad = sorted({f"{j.name!r} ({j.type})" for leaf in leaves for j in path_to(leaf)
+                          if j.type not in ("revolute", "continuous", "fixed")})  # fmt: skip
+            raise URDFError(
+                f"{path}: every path from {root!r} to a leaf holds a joint felnn cannot simulate: {', '.join(bad)}; "
+                "felnn arms are revolute (give end_link= to stop before it)"
+            )
         best = max(s[0] for s in scored)
         tops = {tuple(j.name for j in c if j.type != "fixed") for n, _, c in scored if n == best}
         if len(tops) > 1:

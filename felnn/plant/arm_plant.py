@@ -262,7 +262,9 @@ class ArmPlant:
     def state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """True joint angles (rad) and velocities (rad/s), float64 (dof,) each."""
         s = self._read_states()
-        return torch.tensor([x[0] for x in s], dtype=torch.float64), torch.tensor([x[1] for x in s], dtype=torch.float64)
+        return torch.tensor([x[0] for x in s], dtype=torch.float64), torch.tensor(
+            [x[1] for x in s], dtype=torch.float64
+        )
 
     def measure(self) -> torch.Tensor:
         """Measured joint angles (rad), after encoder quantization, (dof,)."""

@@ -1,0 +1,347 @@
+"""Any serial arm from a URDF: loading, dynamics and regressor against pinocchio, the
+general plant, its motors, gains and patterns, and FEL on the 7-DOF arms."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+from conftest import PHYSICS_RTOL
+
+import felnn
+from felnn.plant import ArmPlant, JointMotor, URDFError, load_urdf
+from felnn.plant.arm_dynamics import mass_matrix, rnea
+from felnn.plant.chain import puma260_chain
+from felnn.plant.urdf import chain_to_urdf
+from felnn.regressor import joint_torque_regressor, regressor_basis
+
+pin = pytest.importorskip("pinocchio")
+
+
+def _data(name: str) -> str:
+    import pybullet_data
+
+    return os.path.join(pybullet_data.getDataPath(), name)
+
+
+def _puma_urdf(tmp_path, dof: int, payload: float = 0.0) -> str:
+    params = felnn.Puma260Params()
+    path = tmp_path / f"puma{dof}_{payload}.urdf"
+    path.write_text(chain_to_urdf(puma260_chain(params, payload, dof), limits=params.limits_for(dof)))
+    return str(path)
+
+
+ROBOT_FILES = {"iiwa": ("kuka_iiwa/model.urdf", None), "panda": ("franka_panda/panda.urdf", "panda_link8")}
+
+
+def _robot(name: str, tmp_path):
+    """(URDF path, end link) of every robot the checks run on."""
+    if name.startswith("puma"):
+        return _puma_urdf(tmp_path, int(name[4:])), None
+    file, end = ROBOT_FILES[name]
+    return _data(file), end
+
+
+def _pinocchio(path: str, arm, payload: float = 0.0):
+    """pinocchio's own model of the same file: joints off the chain locked at 0, and a
+    payload added as a point mass at the last joint's origin."""
+    model = pin.buildModelFromUrdf(path)
+    lock = [i for i in range(1, model.njoints) if model.names[i] not in arm.joint_names]
+    if lock:
+        model = pin.buildReducedModel(model, lock, pin.neutral(model))
+    if payload:
+        model.inertias[model.njoints - 1] = model.inertias[model.njoints - 1] + pin.Inertia(
+            payload, np.zeros(3), np.zeros((3, 3))
+        )
+    return model
+
+
+def _states(arm, n: int, seed: int = 0, slow: bool = True):
+    """States within the joint limits; slow velocities inside the smooth-sign band."""
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor([max(a, -math.pi) for a, _ in arm.limits], dtype=torch.float64)
+    hi = torch.tensor([min(b, math.pi) for _, b in arm.limits], dtype=torch.float64)
+    q = lo + (hi - lo) * torch.rand(n, arm.dof, generator=g, dtype=torch.float64)
+    qd = torch.randn(n, arm.dof, generator=g, dtype=torch.float64) * (0.02 if slow else 1.0)
+    qdd = torch.randn(n, arm.dof, generator=g, dtype=torch.float64)
+    return q, qd, qdd
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+ROBOT_NAMES = ["puma3", "puma6", "iiwa", "panda"]
+
+
+# ---------------------------------------------------------------------- loading
+@pytest.mark.parametrize("name", ["iiwa", "panda"])
+def test_urdf_joints_axes_origins_and_inertias_match_pinocchio(name, tmp_path):
+    path, end = _robot(name, tmp_path)
+    arm = load_urdf(path, end)
+    model = _pinocchio(path, arm)
+    assert arm.dof == 7 == model.nv
+    assert list(arm.joint_names) == list(model.names)[1:]
+    for i, joint in enumerate(arm.joints, start=1):
+        placement = model.jointPlacements[i]
+        origin = np.array(joint.origin)
+        assert np.allclose(origin[:3, :3], placement.rotation, atol=1e-12)
+        assert np.allclose(origin[:3, 3], placement.translation, atol=1e-12)
+        assert np.allclose(model.inertias[i].toDynamicParameters(), arm.bodies[i - 1].dynamic_parameters(), atol=1e-12)
+    # Revolute joints about z: pinocchio's joint type names the axis.
+    assert all(np.allclose(j.axis, (0, 0, 1)) for j in arm.joints)
+
+
+def test_panda_without_end_link_takes_the_arm_chain_and_merges_the_hand():
+    arm = load_urdf(_data("franka_panda/panda.urdf"))
+    assert arm.dof == 7 and "panda_hand" in arm.bodies[-1].links and "panda_leftfinger" in arm.bodies[-1].links
+    assert arm.joint_names == load_urdf(_data("franka_panda/panda.urdf"), "panda_link8").joint_names
+
+
+_LINK = '<link name="{n}"><inertial><mass value="{m}"/><inertia ixx="{i}" ixy="0" ixz="0" iyy="{i}" iyz="0" izz="{i}"/></inertial></link>'
+
+
+def _urdf(tmp_path, joints: list[tuple], links=None, name="t.urdf", extra="") -> str:
+    """A small URDF: joints (name, type, parent, child[, extra xml])."""
+    names = {j[2] for j in joints} | {j[3] for j in joints}
+    body = "".join((links or {}).get(n, _LINK.format(n=n, m=1.0, i=0.01)) for n in sorted(names))
+    js = "".join(
+        f'<joint name="{j[0]}" type="{j[1]}"><parent link="{j[2]}"/><child link="{j[3]}"/>'
+        f'<origin xyz="0 0 0.1"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" velocity="3" effort="10"/>'
+        f"{j[4] if len(j) > 4 else ''}</joint>"
+        for j in joints
+    )
+    path = tmp_path / name
+    path.write_text(f'<?xml version="1.0"?><robot name="t">{body}{js}{extra}</robot>')
+    return str(path)
+
+
+def test_a_plain_serial_urdf_needs_no_other_argument(tmp_path):
+    path = _urdf(tmp_path, [("j1", "revolute", "base", "l1"), ("j2", "continuous", "l1", "l2")])
+    with ArmPlant(path) as plant:
+        assert plant.dof == 2 and plant.limits[1] == (-math.inf, math.inf)
+        q = plant.step([1.0, -1.0])
+        assert q.shape == (2,) and torch.isfinite(q).all()
+
+
+def test_missing_mesh_files_do_not_matter(tmp_path):
+    mesh = '<visual><geometry><mesh filename="package://nowhere/missing.stl"/></geometry></visual>'
+    links = {
+        "l1": f'<link name="l1"><inertial><mass value="1"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>{mesh}</link>'
+    }
+    path = _urdf(tmp_path, [("j1", "revolute", "base", "l1")], links)
+    assert load_urdf(path).dof == 1
+
+
+_BAD = {
+    "prismatic joint": ([("j1", "revolute", "base", "l1"), ("slide", "prismatic", "l1", "l2")], None, "'slide'"),
+    "floating base": ([("free", "floating", "world", "l1"), ("j1", "revolute", "l1", "l2")], None, "'free'"),
+    "mimic joint": ([("j1", "revolute", "base", "l1"), ("j2", "revolute", "l1", "l2", '<mimic joint="j1"/>')],
+                    None, "'j2'"),
+    "negative mass": ([("j1", "revolute", "base", "l1")], {"l1": _LINK.format(n="l1", m=-1.0, i=0.01)}, "'l1'"),
+    "inertia not positive definite": ([("j1", "revolute", "base", "l1")],
+                                      {"l1": _LINK.format(n="l1", m=1.0, i=-0.01)}, "'l1'"),
+    "a body with no mass": ([("j1", "revolute", "base", "l1")], {"l1": '<link name="l1"/>'}, "'j1'"),
+    "branching without an end link": (
+        [("j1", "revolute", "base", "l1"), ("a", "revolute", "l1", "la"), ("b", "revolute", "l1", "lb")], None, "'la'"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(_BAD))
+def test_bad_urdfs_name_the_joint_or_link_at_fault(tmp_path, case):
+    joints, links, needle = _BAD[case]
+    path = _urdf(tmp_path, joints, links)
+    with pytest.raises(URDFError) as info:
+        load_urdf(path)
+    assert needle in str(info.value), str(info.value)
+
+
+def test_an_end_link_that_does_not_exist_is_named(tmp_path):
+    path = _urdf(tmp_path, [("j1", "revolute", "base", "l1")])
+    with pytest.raises(URDFError, match="'hand'"):
+        load_urdf(path, end_link="hand")
+    with pytest.raises(FileNotFoundError, match="nowhere.urdf"):
+        load_urdf(tmp_path / "nowhere.urdf")
+
+
+# ---------------------------------------------------------------------- dynamics
+@pytest.mark.parametrize("payload", [0.0, 0.5])
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_dynamics_regressor_and_mass_matrix_match_pinocchio(name, payload, tmp_path):
+    path, end = _robot(name, tmp_path)
+    arm = load_urdf(path, end)
+    if payload:
+        arm = arm.with_payload(payload)
+    model = _pinocchio(path, arm, payload)
+    data = model.createData()
+    q, qd, qdd = _states(arm, 200, slow=False)
+    kin, params = arm.kinematics(), torch.tensor(arm.dynamic_parameters())
+    tau = rnea(kin, params, q, qd, qdd)
+    y = joint_torque_regressor(kin, q, qd, qdd)
+    m = mass_matrix(kin, params, q)
+    qs, qds, qdds = q.numpy(), qd.numpy(), qdd.numpy()
+    ref_tau = np.stack([pin.rnea(model, data, a, b, c) for a, b, c in zip(qs, qds, qdds)])
+    ref_y = np.stack([pin.computeJointTorqueRegressor(model, data, a, b, c).copy() for a, b, c in zip(qs, qds, qdds)])
+    ref_m = np.stack([pin.crba(model, data, a).copy() for a in qs])
+    ref_m = np.triu(ref_m) + np.triu(ref_m, 1).transpose(0, 2, 1)
+    assert _rel(tau, ref_tau) < PHYSICS_RTOL
+    assert _rel(y, ref_y) < PHYSICS_RTOL
+    assert _rel(m, ref_m) < PHYSICS_RTOL
+
+
+@pytest.mark.parametrize("payload", [0.0, 0.5])
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_plant_truth_and_basis_weights_match_pinocchio_plus_the_motors(name, payload, tmp_path):
+    path, end = _robot(name, tmp_path)
+    plant = ArmPlant(path, end_link=end)
+    try:
+        if payload:
+            plant.attach_payload(payload)
+        model = _pinocchio(path, plant.arm, payload)
+        data = model.createData()
+        q, qd, qdd = _states(plant.arm, 200)
+        a, b, fc, c = (
+            np.array([getattr(m, k) for m in plant.motors]) for k in ("armature", "viscous", "coulomb", "gain")
+        )
+        ref = np.stack([
+            (pin.rnea(model, data, x, y, z) + a * z + b * y + fc * np.tanh(y / plant.coulomb_width)) / c
+            for x, y, z in zip(q.numpy(), qd.numpy(), qdd.numpy())
+        ])  # fmt: skip
+        assert _rel(plant.inverse_dynamics(q, qd, qdd), ref) < PHYSICS_RTOL
+        phi, w = plant.basis()(q, qd, qdd), plant.true_weights()
+        v = torch.stack([f @ wj for f, wj in zip(phi, w)], -1)
+        assert _rel(v, ref) < PHYSICS_RTOL
+        ref_m = np.stack([pin.crba(model, data, x).copy() for x in q.numpy()[:20]])
+        ref_m = np.triu(ref_m) + np.triu(ref_m, 1).transpose(0, 2, 1) + np.diag(a)
+        assert _rel(plant.mass_matrix(q[:20]), ref_m) < PHYSICS_RTOL
+    finally:
+        plant.close()
+
+
+def test_the_puma_truth_matches_pinocchio_on_its_own_urdf(tmp_path):
+    """PumaPlant's independent Newton-Euler model against pinocchio on the URDF it loads."""
+    for dof in (3, 6):
+        plant = felnn.PumaPlant(dof=dof)
+        arm = load_urdf(_puma_urdf(tmp_path, dof))
+        model = _pinocchio(_puma_urdf(tmp_path, dof), arm)
+        data = model.createData()
+        q, qd, qdd = _states(arm, 100)
+        motors = plant.params.motors_for(dof)
+        a, b, fc, c = (np.array([getattr(m, k) for m in motors]) for k in ("armature", "viscous", "coulomb", "gain"))
+        w = plant.params.coulomb_width
+        ref = np.stack([(pin.rnea(model, data, x, y, z) + a * z + b * y + fc * np.tanh(y / w)) / c
+                        for x, y, z in zip(q.numpy(), qd.numpy(), qdd.numpy())])  # fmt: skip
+        assert _rel(plant.inverse_dynamics(q, qd, qdd), ref) < PHYSICS_RTOL
+        plant.close()
+
+
+def test_the_regressor_keeps_only_nonzero_columns_and_reduces_to_base_parameters():
+    plant = ArmPlant.preset("iiwa")
+    full = regressor_basis(plant, reduce=False)
+    base = plant.basis()
+    n = plant.dof
+    # The last joint sees only its own link's parameters and motor.
+    assert all(name.endswith(str(n)) for name in full.names[-1])
+    assert all(s_full >= s_base for s_full, s_base in zip(full.sizes, base.sizes))
+    q, qd, qdd = _states(plant.arm, 400, seed=3, slow=False)
+    for f in base(q, qd, qdd):
+        # Base columns are linearly independent: full column rank over random states.
+        assert torch.linalg.matrix_rank(f).item() == f.shape[1]
+    plant.close()
+
+
+# ---------------------------------------------------------------------- the plant
+@pytest.mark.parametrize("name", ["iiwa", "panda"])
+def test_one_physics_step_matches_the_independent_forward_dynamics(name):
+    plant = ArmPlant.preset(name, control_dt=1e-3)
+    g = torch.Generator().manual_seed(2)
+    c = torch.tensor([m.gain for m in plant.motors], dtype=torch.float64)
+    for q, qd, _ in zip(*_states(plant.arm, 10, seed=4, slow=False)):
+        v = torch.randn(plant.dof, generator=g, dtype=torch.float64) * 3
+        plant.reset(q, qd * 0.5)
+        plant.step(v)
+        acc = (plant.state()[1] - qd * 0.5) / plant.physics_dt
+        expect = torch.linalg.solve(plant.mass_matrix(q), c * (v - plant.inverse_dynamics(q, qd * 0.5, 0 * q)))
+        assert _rel(acc, expect) < PHYSICS_RTOL
+    plant.close()
+
+
+def test_motors_are_sized_from_the_urdf_limits_or_ideal():
+    with ArmPlant.preset("iiwa") as plant:
+        joint, motor = plant.arm.joints[0], plant.motors[0]
+        assert motor.gain * motor.voltage_limit == pytest.approx(joint.effort)
+        assert motor.viscous == pytest.approx(joint.effort / (2.0 * joint.velocity))
+        assert motor.armature == pytest.approx(0.05 * motor.viscous)
+    with ArmPlant.preset("iiwa", motors="ideal") as plant:
+        q, qd, qdd = _states(plant.arm, 5)
+        tau = rnea(plant.arm.kinematics(), torch.tensor(plant.arm.dynamic_parameters()), q, qd, qdd)
+        assert _rel(plant.inverse_dynamics(q, qd, qdd), tau) < PHYSICS_RTOL
+    with pytest.raises(ValueError, match="JointMotor"):
+        ArmPlant.preset("iiwa", motors=[JointMotor(1.0, 0.0, 0.0, 0.0)])
+
+
+@pytest.mark.parametrize("name", ["iiwa", "panda"])
+def test_gains_and_patterns_for_any_arm(name):
+    with ArmPlant.preset(name) as plant:
+        pd = felnn.PDController.for_plant(plant)
+        train, test = felnn.exciting_pattern(plant), felnn.test_pattern(plant)
+        for traj in (train, test):
+            traj.check_limits(plant.limits)
+            assert (traj.qd.abs().amax(0) < torch.tensor(plant.velocity_limits)).all()
+        speed = test.qd.square().mean(0).sqrt() / train.qd.square().mean(0).sqrt()
+        assert ((speed > 1.7) & (speed < 2.05)).all(), speed.tolist()  # about twice as fast
+        assert not torch.allclose(test.q[:300], train.q[::2][:300])
+        h = felnn.run(plant, None, pd, train, 2)
+        assert h.stopped is None and (h.mse[-1] > 1e-7).all() and (h.mse[-1] < 0.05).all()
+    assert felnn.exciting_pattern(dof=6).n_joints == 6 and felnn.test_pattern().n_joints == 3
+
+
+@pytest.mark.parametrize("name", ["iiwa", "panda"])
+def test_smoke_rls_learns_on_a_seven_dof_arm(name):
+    with ArmPlant.preset(name) as plant:
+        train = felnn.exciting_pattern(plant)
+        pd = felnn.PDController.for_plant(plant)
+        pd_mse = felnn.run(plant, None, pd, train, 1).mse[0]
+        model = felnn.BasisInverseDynamics(plant.basis())
+        scales = list(model.subsystem_scales(train.q, train.qd, train.qdd))
+        opt = felnn.RLSOptimizer(model.parameters(), scales=scales)
+        h = felnn.run(plant, model, pd, train, 3, opt)
+        assert h.stopped is None and (h.mse[-1] < 0.1 * pd_mse).all(), (h.mse[-1] / pd_mse).tolist()
+
+
+def test_cli_runs_on_a_named_robot_and_resumes_exactly(tmp_path):
+    from felnn.cli import main
+
+    args = ["run", "exp2", "--robot", "panda", "--rule", "rls", "--repetitions", "3", "--checkpoint-every", "1",
+            "--logdir", str(tmp_path), "--quiet", "--no-figures", "--set", "test=none"]  # fmt: skip
+    assert main([*args, "--name", "a"]) == 0
+    full = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert len(full["mse_first"]) == 7 and full["config"]["kp"] == "auto"
+    import felnn.experiments as ex
+
+    real, calls = ex.run, {"n": 0}
+
+    def stop_third(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    ex.run = stop_third
+    try:
+        assert main([*args, "--name", "b"]) == 130
+    finally:
+        ex.run = real
+    assert main([*args, "--name", "b"]) == 0
+    resumed = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert resumed["mse_joint2"] == full["mse_joint2"] and resumed["weights"] == full["weights"]
+
+
+def test_a_robot_that_is_no_file_is_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="nowhere.urdf"):
+        felnn.ExperimentConfig.preset("exp2", robot=str(tmp_path / "nowhere.urdf"))
+    with pytest.raises(ValueError, match="table2"):
+        felnn.ExperimentConfig(robot="iiwa", tau="table2")
