@@ -440,6 +440,7 @@ def _results(config, model, plant, history: History, fixed, train, test, wall) -
         "ms_fb_last": fb[-1].tolist() if done else None,
         "ms_total_last": history.ms_total[-1].tolist() if done else None,
         "mse_joint2": mse[:, 1].tolist() if done else [],
+        "mse": mse.tolist(),
         "ms_ff": ff.tolist(),
         "ms_fb": fb.tolist(),
         "ms_total": history.ms_total.tolist(),

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.linalg.lapack import dposv as _dposv
 
 from felnn.plant.arm import ArmModel, load_urdf
 from felnn.plant.arm_dynamics import mass_matrix, rnea
@@ -305,21 +306,32 @@ class ArmPlant:
         return self._quantize(self._advance(v, self._n_sub))
 
     def _advance(self, v: list[float], n_steps: int) -> list[float]:
+        # Python floats for the vectors and LAPACK's Cholesky solve (A + M is symmetric
+        # positive definite) for the one matrix: at 7 joints this beats numpy's general
+        # solve and array arithmetic by about 2x.
         sim = self._sim
         get_states, mass, bias, set_torques, step = sim.get_states, sim.mass_matrix, sim.bias, sim.set_torques, sim.step
-        arm, gain, visc, coul = self._arrays
-        cv = gain * np.array(v)
+        arm, gain, visc, coul = (a.tolist() for a in self._arrays)
+        n = self.dof
+        idx = range(n)
+        cv = [gain[i] * v[i] for i in idx]
         iw = 1.0 / self.coulomb_width
-        zero = [0.0] * self.dof
+        tanh = math.tanh
+        zero = [0.0] * n
+        diagonal = np.arange(n) * (n + 1)
+        arm_array = self._arrays[0]
         states = self._read_states()
         for _ in range(n_steps):
             q = [st[0] for st in states]
-            w = np.array([st[1] for st in states])
-            u = cv - visc * w - coul * np.tanh(w * iw)
+            w = [st[1] for st in states]
+            u = [cv[i] - visc[i] * w[i] - coul[i] * tanh(w[i] * iw) for i in idx]
             m = np.array(mass(q))
-            m[np.diag_indices_from(m)] += arm
-            x = np.linalg.solve(m, u - np.array(bias(q, w.tolist(), zero)))
-            set_torques(forces=(u - arm * x).tolist())
+            m.flat[diagonal] += arm_array
+            _, x, info = _dposv(m, np.subtract(u, bias(q, w, zero)))
+            if info != 0:  # not positive definite to working precision: the general solve
+                x = np.linalg.solve(m, np.subtract(u, bias(q, w, zero)))
+            x = x.tolist()
+            set_torques(forces=[u[i] - arm[i] * x[i] for i in idx])
             step()
             states = get_states()
         self._steps += n_steps
