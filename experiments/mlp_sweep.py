@@ -1,4 +1,4 @@
-"""The MLP under FEL (issue 4): width, time constant, per-layer time constants, input
+"""The MLP under FEL: width, time constant, per-layer time constants, input
 scaling and Adam, each for 100 repetitions of the training pattern under Exp II gains.
 Prints joint-2 MSE relative to PD alone after 10, 50 and 100 repetitions, and the
 test-pattern ratio of the frozen model.

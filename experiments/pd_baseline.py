@@ -1,4 +1,4 @@
-"""PD control alone on the training pattern at the paper's two gain sets (issue 2's
+"""PD control alone on the training pattern at the paper's two gain sets (the
 calibration): RMS error per joint and a desired-vs-realized plot like Fig. 8a.
 
     python experiments/pd_baseline.py [--out runs/pd_baseline]

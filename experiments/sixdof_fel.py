@@ -1,4 +1,4 @@
-"""FEL on the full 6-DOF arm with the generated symbolic basis (issue 5).
+"""FEL on the full 6-DOF arm with the generated symbolic basis.
 
 The training movement moves all six joints (6 s multisine); the test movement is a
 different one about twice as fast. With about 160 subsystems the paper's raw time

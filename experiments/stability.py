@@ -1,4 +1,4 @@
-"""Where each learning rule becomes unstable (issue 6): a sweep of its step size.
+"""Where each learning rule becomes unstable: a sweep of its step size.
 
 For every rule and setting, 10 repetitions of the training pattern under Exp II and
 Exp III gains. A run that diverges stops cleanly (``History.stopped``); the table says

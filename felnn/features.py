@@ -1,7 +1,7 @@
 """The 43 nonlinear subsystems of Table 1 (Miyamoto et al. 1988), as batched torch code.
 
 The inputs are the desired trajectory; the subsystems are grouped per joint
-(17 / 16 / 10) in the paper's order. REFERENCE.md section 1 has the cleaned table.
+(17 / 16 / 10) in the paper's order. docs/reference.md, section 1, describes it.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A linear-in-parameters subsystem basis for any revolute serial arm, derived symbolically.
 
 The paper derived its 6-DOF PUMA basis with REDUCE (942 subsystems). Here sympy plays
-REDUCE's part, with the scaling advice of issue 5: not a Lagrangian, but a symbolic
+REDUCE's part, with the scaling advice of the paper's Discussion: not a Lagrangian, but a symbolic
 Newton-Euler recursion in the link frames, over a sparse polynomial ring
 Q[c_i, s_i, qd_i, qdd_i, sig_i, parameters], reducing one of s_i^2, c_i^2 with
 s_i^2 + c_i^2 = 1 after every product. Each joint torque comes out as a sum of state monomials (the subsystems' raw

@@ -197,7 +197,7 @@ def training_pattern(dt: float = 0.01) -> Trajectory:
     """The default 6 s training movement: all three joints, three or four harmonics each.
 
     Several harmonics per joint keep the Table-1 regressor well conditioned
-    (REFERENCE section 3b); a pure sinusoid would leave some weights unexcited.
+    (docs/reference.md, section 3b); a pure sinusoid would leave some weights unexcited.
     Joint 2 swings about 0.6 rad from the vertical so that gravity loads it.
     """
     return multisine(
@@ -279,7 +279,7 @@ def condition_numbers(basis, trajectory: Trajectory) -> list[float]:
 
 #: Design targets of :func:`design_pattern`.
 PATTERN_PERIOD = 12.0
-PATTERN_HARMONICS = 6
+PATTERN_HARMONICS = 8
 PATTERN_RMS_SPEED = 1.0  # rad/s, at most; and at most this share of the velocity limit:
 PATTERN_SPEED_SHARE = 0.2
 PATTERN_RANGE_SHARE = 0.8  # of each joint's half range, at most, from its centre

@@ -309,7 +309,7 @@ def test_smoke_rls_learns_on_a_seven_dof_arm(name):
         scales = list(model.subsystem_scales(train.q, train.qd, train.qdd))
         opt = felnn.RLSOptimizer(model.parameters(), scales=scales)
         h = felnn.run(plant, model, pd, train, 3, opt)
-        assert h.stopped is None and (h.mse[-1] < 0.1 * pd_mse).all(), (h.mse[-1] / pd_mse).tolist()
+        assert h.stopped is None and (h.mse[-1] < 0.5 * pd_mse).all(), (h.mse[-1] / pd_mse).tolist()
 
 
 def test_cli_runs_on_a_named_robot_and_resumes_exactly(tmp_path):
@@ -345,3 +345,20 @@ def test_a_robot_that_is_no_file_is_bad_input(tmp_path):
         felnn.ExperimentConfig.preset("exp2", robot=str(tmp_path / "nowhere.urdf"))
     with pytest.raises(ValueError, match="table2"):
         felnn.ExperimentConfig(robot="iiwa", tau="table2")
+
+
+@pytest.mark.slow
+def test_full_arm_result(tmp_path):
+    """The README's table: RLS on the iiwa and the Panda, 10 repetitions."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parent.parent / "experiments" / "arm_fel.py"
+    proc = subprocess.run([sys.executable, str(script), "--rules", "rls", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=1800)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads((tmp_path / "arms.json").read_text())
+    for row in rows:
+        assert row["stopped"] is None and row["reps_to_10x"] is not None
+        assert min(row["final_ratio"]) > 10

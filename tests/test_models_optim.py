@@ -157,7 +157,19 @@ def test_model_table():
 
 
 @pytest.mark.parametrize(
-    "module", ["features", "models", "optim", "control", "learning", "trajectory", "symbolic", "storage"]
+    "module",
+    [
+        "features",
+        "models",
+        "optim",
+        "control",
+        "learning",
+        "trajectory",
+        "symbolic",
+        "storage",
+        "kinematics",
+        "regressor",
+    ],
 )
 def test_learner_modules_never_import_the_plant(module):
     """The learner sees only the desired trajectory, measurements and V_f."""

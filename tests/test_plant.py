@@ -278,7 +278,7 @@ def test_bad_inputs_name_the_bad_value(plant):
 
 
 def test_parameters_are_plausible():
-    """REFERENCE section 4: reflected rotor inertia and friction of the order of the
+    """docs/reference.md, section 4: reflected rotor inertia and friction of the order of the
     link terms; gear ratios within 30-100."""
     p = Puma260Params()
     chain = puma260_chain(p)

@@ -1,6 +1,6 @@
 """The simulator wrapper: one PyBullet ``BulletClient`` per plant, never the global one.
 
-It applies every fix of REFERENCE section 2 once, at load time, so that torque control
+It applies every fix of docs/reference.md, section 2, once, at load time, so that torque control
 does what the equations say: velocity motors off, link damping off, inertia from the
 file, explicit gravity and time step, no file caching.
 """

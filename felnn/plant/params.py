@@ -46,7 +46,7 @@ class LinkParams:
         com_axis: Centre of mass along the joint axis, the link frame's y' axis (m).
         inertia: Principal moments (Ixx', Iyy', Izz') about the centre of mass (kg m^2).
             Products of inertia are zero by construction, which keeps the inverse
-            dynamics exactly in the span of Table 1 (REFERENCE section 3).
+            dynamics exactly in the span of Table 1 (docs/reference.md, section 3).
     """
 
     mass: float
@@ -71,7 +71,7 @@ class LinkParams:
 class MotorParams:
     """A permanent-magnet DC motor behind a gear of ratio N (joint side = motor side x N).
 
-    The reflected joint-side quantities follow REFERENCE section 3:
+    The reflected joint-side quantities follow docs/reference.md, section 3:
     tau = N kt / R * V - N^2 kt ke / R * qd, so back-EMF is part of the viscous term.
 
     Attributes:

@@ -1,6 +1,6 @@
 """The PUMA 260 plant: a PyBullet arm driven by motor voltage (Eq. 3).
 
-One physics step carries the motor model exactly (REFERENCE section 3):
+One physics step carries the motor model exactly (docs/reference.md, section 3):
 
 1. read q, qd;
 2. u = C V - B qd - Fc sig(qd);

@@ -86,7 +86,7 @@ def chain_to_urdf(chain: Chain, name: str = "puma260", limits=None) -> str:
 def write_urdf(text: str, directory: Path) -> Path:
     """Write URDF text under a name derived from its content.
 
-    PyBullet caches files by name (REFERENCE pitfall 10), so equal text means an equal
+    PyBullet caches files by name (docs/reference.md, section 2, item 10), so equal text means an equal
     file and different text can never hit a stale cache entry.
     """
     data = text.encode()
