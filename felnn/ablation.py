@@ -308,9 +308,16 @@ def _cache_problem(data, config: AblationConfig, job: tuple) -> str | None:
     return None
 
 
+def _entry_digest(entry: dict) -> str:
+    """SHA-256 of a cache entry's canonical JSON (without its own digest)."""
+    body = {k: v for k, v in entry.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
 def _load_cached(path: Path, key: str, config: AblationConfig | None = None, job: tuple | None = None) -> dict | None:
     """A finished job from the cache, or None. An entry of other settings (another
-    key) is simply stale; an unreadable or malformed one is reported and recomputed."""
+    key) is simply stale; an unreadable, malformed or altered one (its digest no longer
+    matches, as after one flipped bit) is reported and recomputed."""
     if not path.exists():
         return None
     try:
@@ -320,17 +327,22 @@ def _load_cached(path: Path, key: str, config: AblationConfig | None = None, job
         return None
     if isinstance(data, dict) and data.get("key") != key:
         return None
+    if isinstance(data, dict) and data.get("sha256") != _entry_digest(data):
+        warnings.warn(f"ablation cache entry {path} fails its checksum (damaged); recomputing it", stacklevel=2)
+        return None
     problem = _cache_problem(data, config, job) if config is not None and job is not None else None
     if problem is not None:
         warnings.warn(f"ablation cache entry {path} is invalid ({problem}); recomputing it", stacklevel=2)
         return None
+    data.pop("sha256")
     return data
 
 
 def _job_to_cache(config: AblationConfig, key: str, learner: str, condition: str, seed: int) -> dict:
-    result = run_job(config, learner, condition, seed, key)
-    atomic_write_json(_cache_path(config, learner, condition, seed), result, indent=None)
-    return finite_json(result)
+    result = finite_json(run_job(config, learner, condition, seed, key))
+    atomic_write_json(_cache_path(config, learner, condition, seed), {**result, "sha256": _entry_digest(result)},
+                      indent=None)  # fmt: skip
+    return result
 
 
 def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bool = False) -> dict:

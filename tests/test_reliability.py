@@ -600,6 +600,8 @@ _BAD_CACHE = {
     "NaN": lambda good: good.replace('"train_rel": 1.0', '"train_rel": NaN').encode(),
     "truncated": lambda good: good[: len(good) // 2].encode(),
     "empty file": lambda good: b"",
+    # One flipped bit that still parses: a digit of a number becomes another digit.
+    "bit flip": lambda good: good.replace('"train_rel": 1.0', '"train_rel": 1.1').encode(),
 }
 
 
@@ -614,7 +616,10 @@ def test_a_bad_ablation_cache_entry_is_recomputed_with_a_warning(tmp_path, how):
     with pytest.warns(UserWarning, match=str(path.name)):
         again = run_ablation(config)
     assert again["jobs_run"] == 1
-    assert json.loads(path.read_text()) == json.loads(good) | {"wall_s": json.loads(path.read_text())["wall_s"]}
+    redone = json.loads(path.read_text())
+    assert {k: v for k, v in redone.items() if k not in ("wall_s", "sha256")} == {
+        k: v for k, v in json.loads(good).items() if k not in ("wall_s", "sha256")
+    }
     assert again["rows"][0]["train_rel"] == first["rows"][0]["train_rel"]
 
 
