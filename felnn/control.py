@@ -126,8 +126,8 @@ class PDController:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         n = plant.dof
         gen = torch.Generator().manual_seed(0)
-        lo = torch.tensor([max(a, -math.pi) for a, _ in plant.limits], dtype=torch.float64)
-        hi = torch.tensor([min(b, math.pi) for _, b in plant.limits], dtype=torch.float64)
+        lo = torch.tensor([a if math.isfinite(a) else -math.pi for a, _ in plant.limits], dtype=torch.float64)
+        hi = torch.tensor([b if math.isfinite(b) else math.pi for _, b in plant.limits], dtype=torch.float64)
         q = lo + (hi - lo) * (0.1 + 0.8 * torch.rand(poses, n, generator=gen, dtype=torch.float64))
         zero = torch.zeros_like(q)
         bias = plant.inverse_dynamics(q, zero, zero)

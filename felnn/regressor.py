@@ -17,6 +17,8 @@ kinematics (:class:`felnn.kinematics.Kinematics`), never its masses or inertias.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from felnn.kinematics import Kinematics, forward_pass, skew
@@ -138,7 +140,8 @@ class RegressorBasis:
         hi = torch.full((n,), torch.pi, dtype=torch.float64)
         if limits is not None:
             for j, (a, b) in enumerate(limits):
-                lo[j], hi[j] = max(float(a), -torch.pi), min(float(b), torch.pi)
+                lo[j] = float(a) if math.isfinite(a) else -torch.pi
+                hi[j] = float(b) if math.isfinite(b) else torch.pi
         q = lo + (hi - lo) * torch.rand(samples, n, generator=gen, dtype=torch.float64)
         qd = torch.randn(samples, n, generator=gen, dtype=torch.float64)
         qdd = torch.randn(samples, n, generator=gen, dtype=torch.float64)
@@ -201,6 +204,12 @@ class RegressorBasis:
         return f"RegressorBasis(sizes={self.sizes}, reduce={self.reduce})"
 
 
+#: A scaled column whose residual, after projecting out the kept ones, is at least this
+#: is independent of them. On the iiwa and the Panda kept residuals are at least 1.1 and
+#: dropped ones at most 3e-11: the choice is far from either.
+_INDEPENDENT = 1e-6
+
+
 def _independent_columns(y: torch.Tensor, tolerance: float, reduce: bool) -> tuple[list[int], torch.Tensor]:
     """Columns of y (S, K) that are not identically zero, or with ``reduce`` a linearly
     independent subset, and the (r, K) map from all parameters to the kept weights."""
@@ -219,7 +228,7 @@ def _independent_columns(y: torch.Tensor, tolerance: float, reduce: bool) -> tup
             col = col - basis @ (basis.T @ col)
             col = col - basis @ (basis.T @ col)
         norm = col.norm()
-        if norm > 1e-6:
+        if norm > _INDEPENDENT:
             kept.append(k)
             basis = torch.cat([basis, (col / norm)[:, None]], 1)
     # Every column in terms of the kept ones, y[:, all] = y[:, kept] @ beta, by the normal

@@ -324,8 +324,8 @@ def design_pattern(
     n = plant.dof
     dt = plant.control_dt if dt is None else dt
     vel = list(getattr(plant, "velocity_limits", [math.inf] * n))
-    lo = [max(a, -math.pi) for a, _ in plant.limits]
-    hi = [min(b, math.pi) for _, b in plant.limits]
+    lo = [a if math.isfinite(a) else -math.pi for a, _ in plant.limits]
+    hi = [b if math.isfinite(b) else math.pi for _, b in plant.limits]
     centre = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
     reach = [PATTERN_RANGE_SHARE * (b - a) / 2 for a, b in zip(lo, hi, strict=True)]
     speeds = [min(PATTERN_RMS_SPEED, PATTERN_SPEED_SHARE * v) for v in vel] if rms_speed is None else list(rms_speed)
@@ -358,7 +358,7 @@ def design_pattern(
 def _arm_patterns(plant) -> tuple[Trajectory, Trajectory]:
     """(exciting, test) of an arm, designed once per arm description."""
     key = (repr(plant.kinematics()) if hasattr(plant, "kinematics") else id(plant), tuple(plant.limits),
-           tuple(getattr(plant, "velocity_limits", ())), plant.control_dt)  # fmt: skip
+           tuple(getattr(plant, "velocity_limits", ())), plant.control_dt, getattr(plant, "coulomb_width", None))  # fmt: skip
     if key not in _DESIGNS:
         exciting = design_pattern(plant)
         # Another movement (seed) at twice the exciting one's speed: half the period,
@@ -373,7 +373,13 @@ def _arm_patterns(plant) -> tuple[Trajectory, Trajectory]:
             if ratio > 0.97:
                 break
         _DESIGNS[key] = (exciting, best[1])
-    return _DESIGNS[key]
+    exciting, test = _DESIGNS[key]
+    # Copies: a caller that edits its tensors must not change the next caller's pattern.
+    return (_copy(exciting), _copy(test))
+
+
+def _copy(t: Trajectory) -> Trajectory:
+    return Trajectory(t.t.clone(), t.q.clone(), t.qd.clone(), t.qdd.clone(), t.dt)
 
 
 _DESIGNS: dict = {}

@@ -91,8 +91,9 @@ def test_urdf_joints_axes_origins_and_inertias_match_pinocchio(name, tmp_path):
         assert np.allclose(origin[:3, :3], placement.rotation, atol=1e-12)
         assert np.allclose(origin[:3, 3], placement.translation, atol=1e-12)
         assert np.allclose(model.inertias[i].toDynamicParameters(), arm.bodies[i - 1].dynamic_parameters(), atol=1e-12)
-    # Revolute joints about z: pinocchio's joint type names the axis.
+    # Every joint of both arms turns about its own z axis, as pinocchio's JointModelRZ.
     assert all(np.allclose(j.axis, (0, 0, 1)) for j in arm.joints)
+    assert all(model.joints[i].shortname() == "JointModelRZ" for i in range(1, model.njoints))
 
 
 def test_panda_without_end_link_takes_the_arm_chain_and_merges_the_hand():
@@ -243,9 +244,9 @@ def test_the_regressor_keeps_only_nonzero_columns_and_reduces_to_base_parameters
     full = regressor_basis(plant, reduce=False)
     base = plant.basis()
     n = plant.dof
-    # The last joint sees only its own link's parameters and motor.
+    # The last joint sees only its own link's parameters and motor; the first sees all.
     assert all(name.endswith(str(n)) for name in full.names[-1])
-    assert all(s_full >= s_base for s_full, s_base in zip(full.sizes, base.sizes))
+    assert {name[-1] for name in full.names[0]} == {str(j + 1) for j in range(n)}
     q, qd, qdd = _states(plant.arm, 400, seed=3, slow=False)
     for f in base(q, qd, qdd):
         # Base columns are linearly independent: full column rank over random states.
@@ -293,7 +294,7 @@ def test_gains_and_patterns_for_any_arm(name):
             assert (traj.qd.abs().amax(0) < torch.tensor(plant.velocity_limits)).all()
         speed = test.qd.square().mean(0).sqrt() / train.qd.square().mean(0).sqrt()
         assert ((speed > 1.7) & (speed < 2.05)).all(), speed.tolist()  # about twice as fast
-        assert not torch.allclose(test.q[:300], train.q[::2][:300])
+        assert (test.q[:600] - train.q[::2][:600]).abs().max() > 0.1  # another path, not the same one faster
         h = felnn.run(plant, None, pd, train, 2)
         assert h.stopped is None and (h.mse[-1] > 1e-7).all() and (h.mse[-1] < 0.05).all()
     assert felnn.exciting_pattern(dof=6).n_joints == 6 and felnn.test_pattern().n_joints == 3
@@ -362,3 +363,119 @@ def test_full_arm_result(tmp_path):
     for row in rows:
         assert row["stopped"] is None and row["reps_to_10x"] is not None
         assert min(row["final_ratio"]) > 10
+
+
+def _synthetic_urdf(tmp_path) -> str:
+    """Every frame case at once: a fixed world-to-base joint with rpy, inertial rpy on
+    every link, a non-unit axis off every coordinate axis, a continuous joint about -y, a
+    fixed child with rpy, a revolute branch off the chain, and a last axis (1, 1, 0)."""
+
+    def link(n, m, xyz="0 0 0", rpy="0 0 0", inertia="0.02 0.001 0.003 0.03 -0.002 0.04"):
+        i = inertia.split()
+        return (f'<link name="{n}"><inertial><origin xyz="{xyz}" rpy="{rpy}"/><mass value="{m}"/>'
+                f'<inertia ixx="{i[0]}" ixy="{i[1]}" ixz="{i[2]}" iyy="{i[3]}" iyz="{i[4]}" izz="{i[5]}"/>'
+                "</inertial></link>")  # fmt: skip
+
+    def joint(n, t, p, c, xyz, rpy, axis="0 0 1"):
+        return (f'<joint name="{n}" type="{t}"><parent link="{p}"/><child link="{c}"/><origin xyz="{xyz}" '
+                f'rpy="{rpy}"/><axis xyz="{axis}"/><limit lower="-2" upper="2" velocity="3" effort="10"/></joint>')  # fmt: skip
+
+    text = (
+        '<robot name="synthetic"><link name="world"/>' + link("base", 2.0)
+        + link("l1", 1.2, "0.05 0.02 0.1", "0.3 -0.7 1.1") + link("t1", 0.4, "0.01 0.03 0.0", "1.0 0.2 -0.5")
+        + link("l2", 0.9, "0.1 0 0", "-0.4 0.9 0.2") + link("f", 0.3, "0 0.02 0.01", "0.5 0.5 0.5")
+        + link("l3", 0.5, "0 0 0.05", "0.2 0.1 0.0")
+        + joint("w", "fixed", "world", "base", "0.1 0.2 0.3", "0.2 0.1 -0.4")
+        + joint("j1", "revolute", "base", "l1", "0 0 0.2", "0.1 0.2 0.3", "0.3 -0.5 0.8")
+        + joint("tf", "fixed", "l1", "t1", "0.1 0 0.1", "0.7 -0.3 0.2")
+        + joint("j2", "continuous", "t1", "l2", "0.2 0.1 0", "-0.2 0.4 0.1", "0 -1 0")
+        + joint("fing", "revolute", "l2", "f", "0.05 0.05 0", "0.3 0.0 0.9", "1 0 0")
+        + joint("j3", "revolute", "l2", "l3", "0.3 0 0", "0 1.5707963267948966 0", "1 1 0") + "</robot>"
+    )  # fmt: skip
+    path = tmp_path / "synthetic.urdf"
+    path.write_text(text)
+    return str(path)
+
+
+def _pin_q(model, q: np.ndarray) -> np.ndarray:
+    """pinocchio's configuration: a continuous joint is (cos, sin)."""
+    out = []
+    for i in range(1, model.njoints):
+        out += [math.cos(q[i - 1]), math.sin(q[i - 1])] if model.joints[i].nq == 2 else [q[i - 1]]
+    return np.array(out)
+
+
+def test_any_frame_convention_matches_pinocchio(tmp_path):
+    path = _synthetic_urdf(tmp_path)
+    arm = load_urdf(path, "l3")
+    assert arm.joint_names == ("j1", "j2", "j3") and "f" in arm.bodies[1].links
+    model = _pinocchio(path, arm)
+    data = model.createData()
+    q, qd, qdd = _states(arm, 100, slow=False)
+    kin, params = arm.kinematics(), torch.tensor(arm.dynamic_parameters())
+    tau, y = rnea(kin, params, q, qd, qdd), joint_torque_regressor(kin, q, qd, qdd)
+    ref = np.stack(
+        [pin.rnea(model, data, _pin_q(model, a), b, c) for a, b, c in zip(q.numpy(), qd.numpy(), qdd.numpy())]
+    )
+    ref_y = np.stack([pin.computeJointTorqueRegressor(model, data, _pin_q(model, a), b, c).copy()
+                      for a, b, c in zip(q.numpy(), qd.numpy(), qdd.numpy())])  # fmt: skip
+    assert _rel(tau, ref) < PHYSICS_RTOL and _rel(y, ref_y) < PHYSICS_RTOL
+    # The URDF the simulator loads describes the same arm.
+    again = tmp_path / "again.urdf"
+    again.write_text(arm.to_urdf())
+    arm2 = load_urdf(again)
+    assert np.abs(arm2.dynamic_parameters() - arm.dynamic_parameters()).max() < 1e-12
+    assert max(np.abs(np.array(a.origin) - np.array(b.origin)).max() for a, b in zip(arm.joints, arm2.joints)) < 1e-12
+    with ArmPlant(path, end_link="l3", control_dt=1e-3) as plant:
+        c = torch.tensor([m.gain for m in plant.motors], dtype=torch.float64)
+        for x, v in zip(*_states(plant.arm, 5, seed=9, slow=False)[:2]):
+            volts = torch.ones(3, dtype=torch.float64)
+            plant.reset(x, v)
+            plant.step(volts)
+            acc = (plant.state()[1] - v) / plant.physics_dt
+            expect = torch.linalg.solve(plant.mass_matrix(x), c * (volts - plant.inverse_dynamics(x, v, 0 * x)))
+            assert _rel(acc, expect) < PHYSICS_RTOL
+
+
+def test_roll_pitch_yaw_is_exact_even_at_gimbal_lock():
+    from felnn.plant.arm import _xyz_rpy
+
+    def rot(r, p, y):
+        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        return rz @ ry @ rx
+
+    worst = 0.0
+    for k in range(200):
+        pitch = math.copysign(math.pi / 2 - 10.0 ** -(k % 16), (-1) ** k) if k % 2 else 0.37 * k
+        t = np.eye(4)
+        t[:3, :3] = rot(0.1 * k, pitch, 0.3 * k)
+        worst = max(worst, np.abs(rot(*_xyz_rpy(t)[1]) - t[:3, :3]).max())
+    assert worst < 1e-13
+
+
+def test_a_loop_is_refused_not_followed(tmp_path):
+    path = _urdf(tmp_path, [("j1", "revolute", "base", "l1"), ("ab", "fixed", "a", "b"), ("ba", "fixed", "b", "a")])
+    with pytest.raises(URDFError, match="not reachable"):
+        load_urdf(path, "a")
+
+
+def test_the_plant_has_no_joint_stops_and_stays_exact_past_a_limit():
+    with ArmPlant.preset("iiwa", motors="ideal", control_dt=1e-3) as plant:
+        q = torch.zeros(7, dtype=torch.float64)
+        q[1] = plant.limits[1][1] - 1e-4
+        qd = torch.zeros(7, dtype=torch.float64)
+        qd[1] = 1.0
+        plant.reset(q, qd)
+        v = torch.zeros(7, dtype=torch.float64)
+        plant.step(v)
+        acc = (plant.state()[1] - qd) / plant.physics_dt
+        expect = torch.linalg.solve(plant.mass_matrix(q), -plant.inverse_dynamics(q, qd, 0 * q))
+        assert _rel(acc, expect) < PHYSICS_RTOL
+        for _ in range(5):
+            plant.step(v)
+        state = plant.get_state()
+        assert state["q"][1] > plant.limits[1][1]
+        plant.set_state(state)  # a saved state past a limit restores

@@ -19,6 +19,7 @@ the masses and inertias are ground truth.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -133,9 +134,14 @@ class ArmModel:
         bodies = (*self.bodies[:-1], _body(*merged, (*last.links, "payload")))
         return replace(self, bodies=bodies)
 
-    def to_urdf(self) -> str:
+    def to_urdf(self, limits: bool = True) -> str:
         """A URDF of just this serial chain (one link per body, inertia in principal axes):
-        what the simulator loads, so that it and the ground truth describe one arm."""
+        what the simulator loads, so that it and the ground truth describe one arm.
+
+        Args:
+            limits: Write the joint limits. The plant writes none (lower > upper, which
+                PyBullet reads as unlimited): a joint stop is not in the dynamics model.
+        """
         # The base is fixed: its inertial only keeps PyBullet from inventing one.
         base = (
             '  <link name="base">\n    <inertial>\n      <mass value="1.0"/>\n'
@@ -147,6 +153,8 @@ class ArmModel:
             link = f"body{i + 1}"
             xyz, rpy = _xyz_rpy(np.array(j.origin))
             lo, hi = (j.lower, j.upper) if math.isfinite(j.lower) and math.isfinite(j.upper) else (-1e9, 1e9)
+            if not limits:
+                lo, hi = 1.0, -1.0
             kind = "revolute" if math.isfinite(j.lower) else "continuous"
             vel = j.velocity if math.isfinite(j.velocity) else 1e9
             eff = j.effort if math.isfinite(j.effort) else 1e9
@@ -176,13 +184,17 @@ def _f3(v) -> str:
 
 
 def _xyz_rpy(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Translation and URDF roll-pitch-yaw (R = Rz(y) Ry(p) Rx(r)) of a 4x4 transform."""
+    """Translation and URDF roll-pitch-yaw (R = Rz(y) Ry(p) Rx(r)) of a 4x4 transform.
+
+    Roll first, then pitch and yaw from R Rx(roll)^T = Rz(y) Ry(p): exact to rounding
+    everywhere, the gimbal-locked pitch of +-pi/2 included.
+    """
     r = t[:3, :3]
-    pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
-    if abs(math.cos(pitch)) < 1e-12:  # gimbal lock: put all of the rotation in yaw
-        roll, yaw = 0.0, math.atan2(-r[0, 1], r[1, 1])
-    else:
-        roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
+    roll = math.atan2(r[2, 1], r[2, 2])
+    c, s = math.cos(roll), math.sin(roll)
+    m = r @ np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+    pitch = math.atan2(-m[2, 0], m[2, 2])
+    yaw = math.atan2(-m[0, 1], m[1, 1])
     return t[:3, 3].copy(), np.array([roll, pitch, yaw])
 
 
@@ -208,6 +220,11 @@ def _as_tuple4(t: np.ndarray) -> tuple:
     return tuple(tuple(float(x) for x in row) for row in t)
 
 
+def _positive_semidefinite(inertia: np.ndarray) -> bool:
+    eig = np.linalg.eigvalsh(inertia)
+    return bool(eig.min() >= -1e-12 * max(abs(eig.max()), 1e-30))
+
+
 def _check_inertial(link, where: str) -> tuple[float, np.ndarray, np.ndarray]:
     """(mass, com, inertia about com) of a URDF link in its own frame; zeros if none."""
     inertial = link.inertial
@@ -220,8 +237,7 @@ def _check_inertial(link, where: str) -> tuple[float, np.ndarray, np.ndarray]:
         raise URDFError(f"link {link.name!r}{where} has mass {mass!r}; it must be finite and non-negative")
     if not np.all(np.isfinite(i)) or not np.allclose(i, i.T):
         raise URDFError(f"link {link.name!r}{where} has a non-symmetric or non-finite inertia {i.tolist()}")
-    eig = np.linalg.eigvalsh(i)
-    if mass > 0 and (eig.min() < -1e-12 * max(eig.max(), 1e-30)):
+    if not _positive_semidefinite(i):
         raise URDFError(f"link {link.name!r}{where} has an inertia that is not positive semi-definite: {i.tolist()}")
     r = t[:3, :3]
     return mass, t[:3, 3].copy(), r @ i @ r.T
@@ -268,9 +284,14 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
     if len(roots) != 1:
         raise URDFError(f"a URDF arm has one root link, found {roots}")
     root = roots[0]
-    for j in robot.joints:
-        if j.type == "floating":
-            raise URDFError(f"joint {j.name!r} is floating: felnn simulates fixed-base arms only")
+    reached, todo = {root}, [root]
+    while todo:
+        for j in children.get(todo.pop(), []):
+            if j.child not in reached:
+                reached.add(j.child)
+                todo.append(j.child)
+    if reached != set(links):
+        raise URDFError(f"links {sorted(set(links) - reached)} are not reachable from the root {root!r} (a loop?)")
 
     def path_to(link_name: str) -> list:
         out = []
@@ -304,6 +325,8 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
         raise URDFError(f"end_link {end_link!r} is not a link of {path}; links are {sorted(links)}")
     chain = path_to(end_link)
     for j in chain:
+        if j.type == "floating":
+            raise URDFError(f"joint {j.name!r} on the chain is floating: felnn simulates fixed-base arms only")
         if j.type in ("prismatic", "planar"):
             raise URDFError(f"joint {j.name!r} on the chain to {end_link!r} is {j.type}: felnn arms are revolute")
         if j.mimic is not None:
@@ -340,11 +363,13 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
             r = t[:3, :3]
             parts.append((m, r @ c + t[:3, 3], r @ i @ r.T))
         mass, com, inertia = _combine(parts)
+        names = [lk.name for lk, _ in members]
         if mass <= 0:
-            raise URDFError(f"the body moved by joint {j.name!r} (links {[lk.name for lk, _ in members]}) has no mass")
-        if np.linalg.eigvalsh(inertia).min() <= 0:
+            raise URDFError(f"the body moved by joint {j.name!r} (links {names}) has no mass")
+        if not _positive_semidefinite(inertia):
             raise URDFError(
-                f"the body moved by joint {j.name!r} has an inertia that is not positive definite: {inertia.tolist()}"
+                f"the body moved by joint {j.name!r} (links {names}) has an inertia that is not positive "
+                f"semi-definite: {inertia.tolist()}"
             )
         bodies.append(_body(mass, com, inertia, [lk.name for lk, _ in members]))
         # The joint's frame relative to the previous joint's frame (through fixed joints).
@@ -359,6 +384,9 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
             raise URDFError(f"joint {j.name!r} has axis {axis.tolist()}, which has no direction")
         lim = j.limit
         continuous = j.type == "continuous"
+        if not continuous and (lim is None or lim.lower is None or lim.upper is None):
+            warnings.warn(f"revolute joint {j.name!r} gives no lower and upper limit: treated as unlimited",
+                          stacklevel=2)  # fmt: skip
         lower = -math.inf if continuous or lim is None or lim.lower is None else float(lim.lower)
         upper = math.inf if continuous or lim is None or lim.upper is None else float(lim.upper)
         if lower > upper:

@@ -118,7 +118,8 @@ class ArmPlant:
     """A fixed-base serial arm from a URDF, simulated in PyBullet and driven by voltage.
 
     Args:
-        urdf: A URDF file, or an :class:`~felnn.plant.arm.ArmModel`.
+        urdf: A URDF file, or an :class:`~felnn.plant.arm.ArmModel` (which brings its own
+            gravity; ``gravity`` then is not used).
         end_link: The chain's last link, for a URDF whose revolute joints branch.
         motors: ``"sized"`` (default, :meth:`JointMotor.sized_for` each joint), ``"ideal"``
             (torque actuators), or one :class:`JointMotor` per joint.
@@ -168,7 +169,7 @@ class ArmPlant:
         self._vmax = [x.voltage_limit for x in m]
         self._arrays = tuple(np.array([getattr(x, k) for x in m]) for k in ("armature", "gain", "viscous", "coulomb"))
         self.payload = 0.0
-        self._sim = BulletSim(self.arm.to_urdf(), physics_dt, self.arm.gravity)
+        self._sim = BulletSim(self.arm.to_urdf(limits=False), physics_dt, self.arm.gravity)
         if len(self._sim.movable) != self.dof:
             raise RuntimeError(f"PyBullet found {len(self._sim.movable)} revolute joints, the arm has {self.dof}")
         self._basis = None
@@ -243,6 +244,9 @@ class ArmPlant:
             if abs(w) > MAX_JOINT_SPEED:
                 raise ValueError(f"qd[{j}]={w!r} rad/s exceeds the maximum joint speed {MAX_JOINT_SPEED} rad/s")
 
+    def _clip(self, q: list[float]) -> list[float]:
+        return [min(max(a, j.lower), j.upper) for a, j in zip(q, self.arm.joints, strict=True)]
+
     def reset(self, q=None, qd=None) -> torch.Tensor:
         """Put the arm at (q, qd) (default: the rest pose, at rest); returns the measured angles."""
         n = self.dof
@@ -284,7 +288,8 @@ class ArmPlant:
         if self.payload != state["payload"]:
             self.attach_payload(state["payload"])
         q, qd = _as_vector("state['q']", state["q"], self.dof), _as_vector("state['qd']", state["qd"], self.dof)
-        self._check_state(q, qd)
+        # A saved state may lie past a limit (the arm has no stops): only its speed is checked.
+        self._check_state(self._clip(q), qd)
         self._sim.reset_joints(q, qd)
         self._states, self._steps, self._last_list = None, int(state["steps"]), list(state["last_voltage"])
 
@@ -353,7 +358,7 @@ class ArmPlant:
         self.arm = self._nominal.with_payload(mass) if mass else self._nominal
         old = self._sim
         # A fresh client: PyBullet's dynamics caches ignore changeDynamics.
-        self._sim = BulletSim(self.arm.to_urdf(), self.physics_dt, self.arm.gravity)
+        self._sim = BulletSim(self.arm.to_urdf(limits=False), self.physics_dt, self.arm.gravity)
         self._sim.reset_joints(q.tolist(), qd.tolist())
         self._states = None
         old.close()

@@ -239,7 +239,8 @@ class PumaPlant:
             self.attach_payload(state["payload"])
         q = _as_vector("state['q']", state["q"], self._dof)
         qd = _as_vector("state['qd']", state["qd"], self._dof)
-        self._check_state(q, qd)
+        # A saved state may lie past a limit (the arm has no stops): only its speed is checked.
+        self._check_state([min(max(a, lo), hi) for a, (lo, hi) in zip(q, self._limits, strict=True)], qd)
         self._sim.reset_joints(q, qd)
         self._states = None
         self._steps = int(state["steps"])
