@@ -1,6 +1,6 @@
 """The PUMA 260 plant: a PyBullet arm driven by motor voltage (Eq. 3).
 
-One physics step carries the motor model exactly (REFERENCE section 3):
+One physics step carries the motor model exactly (docs/reference.md, section 3):
 
 1. read q, qd;
 2. u = C V - B qd - Fc sig(qd);
@@ -155,6 +155,11 @@ class PumaPlant:
         return self._dof
 
     @property
+    def limits(self) -> tuple[tuple[float, float], ...]:
+        """(lower, upper) per joint (rad)."""
+        return tuple(self._limits)
+
+    @property
     def chain(self):
         """The arm's description (:class:`felnn.plant.chain.Chain`), with the current
         payload: ground truth, for :func:`felnn.symbolic_basis`, tests and reports."""
@@ -234,7 +239,8 @@ class PumaPlant:
             self.attach_payload(state["payload"])
         q = _as_vector("state['q']", state["q"], self._dof)
         qd = _as_vector("state['qd']", state["qd"], self._dof)
-        self._check_state(q, qd)
+        # A saved state may lie past a limit (the arm has no stops): only its speed is checked.
+        self._check_state([min(max(a, lo), hi) for a, (lo, hi) in zip(q, self._limits, strict=True)], qd)
         self._sim.reset_joints(q, qd)
         self._states = None
         self._steps = int(state["steps"])
