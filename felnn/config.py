@@ -367,13 +367,13 @@ class ExperimentConfig:
             if raw.lower() not in words:
                 raise InvalidConfigError(f"{key} must be true or false, got {text!r}")
             return words[raw.lower()]
-        if str in kinds and float in kinds and not re.fullmatch(r"[-+0-9.eE]+|inf|nan", raw, re.IGNORECASE):
-            return text
         if list in kinds and raw.startswith("["):
             try:
                 return json.loads(raw)
             except json.JSONDecodeError:
                 raise InvalidConfigError(f"{key} must be a JSON list, got {text!r}") from None
+        if str in kinds and float in kinds and not re.fullmatch(r"[-+0-9.eE]+|inf|nan", raw, re.IGNORECASE):
+            return text
         if int in kinds:
             if not re.fullmatch(r"[+-]?[0-9]+", raw):
                 raise InvalidConfigError(f"{key} must be an integer, got {text!r}")

@@ -164,8 +164,8 @@ _API_CASES = [
     ("checkpoint of an object", lambda: storage.save_checkpoint(Path("/tmp/x.pt"), {"a": object()}), "object"),
     ("PumaPlant tiny physics_dt", lambda: PumaPlant(physics_dt=1e-300), "1e-300"),
     ("reset str", lambda: _shared_plant().reset("abc"), "'abc'"),
-    ("set_state outside limits",
-     lambda: _shared_plant().set_state({**_shared_plant().get_state(), "q": [0.0, 100.0, 0.0]}), "100.0"),
+    ("set_state absurd speed",
+     lambda: _shared_plant().set_state({**_shared_plant().get_state(), "qd": [0.0, 1e9, 0.0]}), "1000000000.0"),
     ("PD kp bool", lambda: PDController(True, 1.0), "True"),
     ("PD kp str", lambda: PDController("abc", 1.0), "'abc'"),
     ("PD kp huge", lambda: PDController(1e200, 1.0), "1e+200"),
@@ -304,6 +304,7 @@ def test_set_values_are_parsed_by_the_field_type():
     assert ExperimentConfig.parse_value("tau", "[[1, 2]]") == [[1, 2]]
     assert ExperimentConfig.parse_value("test", "null") is None
     assert ExperimentConfig.parse_value("name", "true") == "true"
+    assert ExperimentConfig.parse_value("kp", "auto") == "auto" and ExperimentConfig.parse_value("kp", "20") == 20.0
 
 
 # ---------------------------------------------------------------------- velocity
