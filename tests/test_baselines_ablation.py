@@ -41,7 +41,7 @@ def test_computed_torque_model_is_frozen_at_construction():
 
 
 def test_pd_job_equals_the_pd_baseline_of_the_plant():
-    """The ablation's PD row is the PD-only run of the plant issue, to the bit."""
+    """The ablation's PD row is the PD-only run of the plant, to the bit."""
     config = AblationConfig.quick(perturbation=0.0)
     job = run_job(config, "pd", "exp2", 0)
     with PumaPlant() as plant:

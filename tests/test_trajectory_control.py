@@ -95,7 +95,7 @@ def _pd_run(kp, kd):
 
 
 def test_calibration_pd_only_leaves_something_to_learn():
-    """Issue 2 calibration: joint-2 RMS >= 0.02 rad at Kp=60/Kd=1.2, worse at 20/0.4,
+    """The PD calibration: joint-2 RMS >= 0.02 rad at Kp=60/Kd=1.2, worse at 20/0.4,
     with overshoot, and both loops stable."""
     stiff, soft = _pd_run(60.0, 1.2), _pd_run(20.0, 0.4)
     rms_stiff, rms_soft = stiff.mse[0].sqrt(), soft.mse[0].sqrt()
