@@ -28,7 +28,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from felnn.plant.arm import ArmModel, load_urdf
 from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.bullet import BulletSim
-from felnn.plant.puma import MAX_CONTROL_DT, MAX_JOINT_SPEED, MAX_SUBSTEPS, _as_vector, _positive_number
+from felnn.plant.voltage_arm import MAX_CONTROL_DT, MAX_PAYLOAD, MAX_SUBSTEPS, VoltageArm, _positive_number
 
 __all__ = ["ROBOTS", "ArmPlant", "JointMotor"]
 
@@ -114,7 +114,7 @@ ROBOTS = {
 }
 
 
-class ArmPlant:
+class ArmPlant(VoltageArm):
     """A fixed-base serial arm from a URDF, simulated in PyBullet and driven by voltage.
 
     Args:
@@ -206,6 +206,9 @@ class ArmPlant:
         """q = 0 clipped into the joint limits."""
         return [min(max(0.0, j.lower), j.upper) for j in self.arm.joints]
 
+    def _joint_label(self, j: int) -> str:
+        return f"joint {self.arm.joints[j].name!r}"
+
     # ------------------------------------------------------------------ description
     @property
     def dof(self) -> int:
@@ -230,78 +233,7 @@ class ArmPlant:
         """Frames, axes and gravity: all a learner may know of the arm."""
         return self._nominal.kinematics()
 
-    @property
-    def time(self) -> float:
-        return self._steps * self.physics_dt
-
-    # ------------------------------------------------------------------ state
-    def _check_state(self, q: list[float], qd: list[float]) -> None:
-        for j, (a, joint) in enumerate(zip(q, self.arm.joints, strict=True)):
-            if not joint.lower <= a <= joint.upper:
-                raise ValueError(f"q[{j}]={a!r} rad is outside joint {joint.name!r}'s limits "
-                                 f"[{joint.lower:.4g}, {joint.upper:.4g}] rad")  # fmt: skip
-        for j, w in enumerate(qd):
-            if abs(w) > MAX_JOINT_SPEED:
-                raise ValueError(f"qd[{j}]={w!r} rad/s exceeds the maximum joint speed {MAX_JOINT_SPEED} rad/s")
-
-    def _clip(self, q: list[float]) -> list[float]:
-        return [min(max(a, j.lower), j.upper) for a, j in zip(q, self.arm.joints, strict=True)]
-
-    def reset(self, q=None, qd=None) -> torch.Tensor:
-        """Put the arm at (q, qd) (default: the rest pose, at rest); returns the measured angles."""
-        n = self.dof
-        qv = self._rest_pose() if q is None else _as_vector("q", q, n)
-        qdv = [0.0] * n if qd is None else _as_vector("qd", qd, n)
-        self._check_state(qv, qdv)
-        self._sim.reset_joints(qv, qdv)
-        self._states, self._steps, self._last_list = None, 0, [0.0] * n
-        return torch.tensor(self._quantize(qv), dtype=torch.float64)
-
-    def _read_states(self):
-        return self._states if self._states is not None else self._sim.get_states()
-
-    def _quantize(self, q: list[float]) -> list[float]:
-        res = self.encoder_resolution
-        return q if res is None else [round(a / res) * res for a in q]
-
-    def state(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """True joint angles (rad) and velocities (rad/s), float64 (dof,) each."""
-        s = self._read_states()
-        return torch.tensor([x[0] for x in s], dtype=torch.float64), torch.tensor(
-            [x[1] for x in s], dtype=torch.float64
-        )
-
-    def measure(self) -> torch.Tensor:
-        """Measured joint angles (rad), after encoder quantization, (dof,)."""
-        return torch.tensor(self._quantize([x[0] for x in self._read_states()]), dtype=torch.float64)
-
-    def measure_velocity(self) -> torch.Tensor:
-        """Measured joint velocities (rad/s), (dof,)."""
-        return torch.tensor([x[1] for x in self._read_states()], dtype=torch.float64)
-
-    def get_state(self) -> dict:
-        s = self._read_states()
-        return {"q": [x[0] for x in s], "qd": [x[1] for x in s], "steps": self._steps, "payload": self.payload,
-                "last_voltage": list(self._last_list)}  # fmt: skip
-
-    def set_state(self, state: dict) -> None:
-        if self.payload != state["payload"]:
-            self.attach_payload(state["payload"])
-        q, qd = _as_vector("state['q']", state["q"], self.dof), _as_vector("state['qd']", state["qd"], self.dof)
-        # A saved state may lie past a limit (the arm has no stops): only its speed is checked.
-        self._check_state(self._clip(q), qd)
-        self._sim.reset_joints(q, qd)
-        self._states, self._steps, self._last_list = None, int(state["steps"]), list(state["last_voltage"])
-
-    @property
-    def last_voltage(self) -> torch.Tensor:
-        return torch.tensor(self._last_list, dtype=torch.float64)
-
     # ------------------------------------------------------------------ stepping
-    def step(self, voltage) -> torch.Tensor:
-        """Hold ``voltage`` (V, (dof,)) for one control period; return the measured angles."""
-        return torch.tensor(self.step_list(_as_vector("voltage", voltage, self.dof)), dtype=torch.float64)
-
     def step_list(self, voltage: list[float]) -> list[float]:
         """:meth:`step` on Python floats: the fast path of the learning loop."""
         if len(voltage) != self.dof or not all(math.isfinite(x) for x in voltage):
@@ -346,8 +278,6 @@ class ArmPlant:
     # ------------------------------------------------------------------ payload
     def attach_payload(self, mass: float) -> None:
         """A point mass (kg) at the last joint's frame origin, while running; replaces any."""
-        from felnn.plant.puma import MAX_PAYLOAD
-
         if isinstance(mass, bool) or not isinstance(mass, (int, float)):
             raise TypeError(f"payload mass must be a number (kg), got {mass!r}")
         top = max(MAX_PAYLOAD, 0.2 * sum(b.mass for b in self._nominal.bodies))
@@ -362,9 +292,6 @@ class ArmPlant:
         self._sim.reset_joints(q.tolist(), qd.tolist())
         self._states = None
         old.close()
-
-    def detach_payload(self) -> None:
-        self.attach_payload(0.0)
 
     # ------------------------------------------------------------------ truth
     def _tensors(self, *xs):
@@ -414,17 +341,3 @@ class ArmPlant:
         a, b, fc, c = self._motor_tensors()
         w = self.basis().weights_for(torch.tensor(self.arm.dynamic_parameters()), a, b, fc, c)
         return tuple(x.to(dtype) for x in w)
-
-    def close(self) -> None:
-        self._sim.close()
-
-    def __enter__(self) -> ArmPlant:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        sim = getattr(self, "_sim", None)
-        if sim is not None:
-            sim.close()
