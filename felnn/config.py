@@ -20,7 +20,7 @@ from pathlib import Path
 
 # The config is harness-side: it may know the plant's limits (the learner may not).
 from felnn.control import MAX_GAIN
-from felnn.plant.puma import MAX_CONTROL_DT, MAX_PAYLOAD, MAX_SUBSTEPS
+from felnn.plant.voltage_arm import MAX_PAYLOAD, physics_substeps
 from felnn.trajectory import PATTERN_PERIOD as ARM_PATTERN_PERIOD
 
 __all__ = [
@@ -259,16 +259,10 @@ class ExperimentConfig:
         _integer("checkpoint_every", self.checkpoint_every, low=1)
         _number("physics_dt", self.physics_dt)
         _number("control_dt", self.control_dt)
-        n_sub = round(self.control_dt / self.physics_dt)
-        if n_sub < 1 or abs(n_sub * self.physics_dt - self.control_dt) > 1e-9 * self.control_dt:
-            raise InvalidConfigError(
-                f"control_dt={self.control_dt!r} must be an integer multiple of physics_dt={self.physics_dt!r}"
-            )
-        if n_sub > MAX_SUBSTEPS or self.control_dt > MAX_CONTROL_DT:
-            raise InvalidConfigError(
-                f"control_dt={self.control_dt!r} / physics_dt={self.physics_dt!r} gives {n_sub} physics steps per "
-                f"control period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
-            )
+        try:
+            physics_substeps(self.physics_dt, self.control_dt)
+        except ValueError as e:
+            raise InvalidConfigError(str(e)) from None
         periods = PATTERN_PERIODS if self.robot == "puma" else dict.fromkeys(TRAJECTORIES, ARM_PATTERN_PERIOD)
         for name in (self.train, self.test):
             period = periods.get(name)

@@ -211,6 +211,7 @@ def run(
         ``DIVERGENCE_ERROR`` rad) the run stops at the end of that step and
         ``History.stopped`` says why.
     """
+    keep_traces = tuple(keep_traces)  # read twice below: an iterator must not be used up by the check
     _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
                          fast, progress)  # fmt: skip
     n = getattr(plant, "dof", trajectory.n_joints)

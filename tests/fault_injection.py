@@ -294,7 +294,6 @@ def divergence_trials(root: Path, tally: Tally, rules=("paper", "normalized", "n
     must exit 1 with results.json consistent with the checkpoint and no NaN on disk."""
     import felnn.experiments as ex
     from felnn.cli import main as cli_main
-    from felnn.plant import PumaPlant
 
     reps = 3
     steps = len(felnn_training_pattern())
@@ -327,7 +326,6 @@ def divergence_trials(root: Path, tally: Tally, rules=("paper", "normalized", "n
                 ex._make_plant = real
             held, note = _consistent_after_divergence(folder, code, where)
             tally.add("divergence", held, False, f"{rule} {where}: {note}")
-    del PumaPlant
 
 
 def felnn_training_pattern():

@@ -88,9 +88,8 @@ def _run_with(**kw):
         plant = _shared_plant()
         args = {"model": None, "feedback": PDController(60, 1.2), "trajectory": felnn.training_pattern(),
                 "repetitions": 1, **kw}  # fmt: skip
-        return felnn.run(
-            plant, args.pop("model"), args.pop("feedback"), args.pop("trajectory"), args.pop("repetitions")
-        )
+        positional = [args.pop(k) for k in ("model", "feedback", "trajectory", "repetitions")]
+        return felnn.run(plant, *positional, **args)  # the rest as keywords
 
     return call
 
@@ -174,14 +173,14 @@ _API_CASES = [
     ("PD n_joints 0", lambda: PDController(1.0, 1.0, n_joints=0), "0"),
     ("PD n_joints float", lambda: PDController(1.0, 1.0, n_joints=2.5), "2.5"),
     ("FELController feedback None", lambda: FELController(None, None), "None"),
-    ("run start_repetition<0", lambda: _run_with_kw(start_repetition=-5)(), "-5"),
-    ("run start_repetition str", lambda: _run_with_kw(start_repetition="a")(), "'a'"),
-    ("run keep_traces", lambda: _run_with_kw(keep_traces=(7,))(), "[7]"),
-    ("run fast str", lambda: _run_with_kw(fast="no")(), "'no'"),
-    ("run reset str", lambda: _run_with_kw(reset="no")(), "'no'"),
-    ("run optimizer str", lambda: _run_with_kw(optimizer="x")(), "'x'"),
+    ("run start_repetition<0", _run_with(start_repetition=-5), "-5"),
+    ("run start_repetition str", _run_with(start_repetition="a"), "'a'"),
+    ("run keep_traces", _run_with(keep_traces=(7,)), "[7]"),
+    ("run fast str", _run_with(fast="no"), "'no'"),
+    ("run reset str", _run_with(reset="no"), "'no'"),
+    ("run optimizer str", _run_with(optimizer="x"), "'x'"),
     ("run model str", _run_with(model="x"), "'x'"),
-    ("run events", lambda: _run_with_kw(events={0: 5})(), "5"),
+    ("run events", _run_with(events={0: 5}), "5"),
     ("run_experiment dict", lambda: ex.run_experiment({"name": "x"}), "dict"),
     ("trajectory from_arrays dt str",
      lambda: Trajectory.from_arrays(torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3, 3), dt="0.01"), "'0.01'"),
@@ -191,13 +190,6 @@ _API_CASES = [
     ("parse int unicode digit", lambda: ExperimentConfig.parse_value("seed", "\u0663"), "'\u0663'"),
     ("ablation no learners", lambda: AblationConfig(learners=()), "()"),
 ]  # fmt: skip
-
-
-def _run_with_kw(**kw):
-    def call():
-        return felnn.run(_shared_plant(), None, PDController(60, 1.2), felnn.training_pattern(), 1, **kw)
-
-    return call
 
 
 BAD_INPUT = [(f"config {k}={v!r}", _config(**{k: v}), repr(v)) for k, v in _CONFIG_CASES] + _API_CASES

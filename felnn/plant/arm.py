@@ -336,14 +336,14 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
         raise URDFError(f"{path}: the chain from {root!r} to {end_link!r} has no revolute joint")
     chain_links = {j.child for j in chain} | {root}
 
-    def subtree(link_name: str, transform: np.ndarray, out: list, body_of: str) -> None:
+    def subtree(link_name: str, transform: np.ndarray, out: list) -> None:
         """Collect (link, transform into the body frame) of everything rigidly merged."""
         out.append((links[link_name], transform))
         for j in children.get(link_name, []):
             if j.child in chain_links:
                 continue
             t = transform @ (np.eye(4) if j.origin is None else np.array(j.origin, dtype=float))
-            subtree(j.child, t, out, body_of)
+            subtree(j.child, t, out)
 
     # Each chain link's rigid set: itself, what hangs off it, and the fixed chain links
     # up to the next revolute joint.
@@ -353,10 +353,10 @@ def load_urdf(path: str | Path, end_link: str | None = None, *, gravity: float =
         stop = chain.index(movable[k + 1]) if k + 1 < len(movable) else len(chain)
         members = []
         transform = np.eye(4)
-        subtree(j.child, transform, members, j.child)
+        subtree(j.child, transform, members)
         for fixed in chain[start + 1 : stop]:
             transform = transform @ (np.eye(4) if fixed.origin is None else np.array(fixed.origin, dtype=float))
-            subtree(fixed.child, transform, members, j.child)
+            subtree(fixed.child, transform, members)
         parts = []
         for link, t in members:
             m, c, i = _check_inertial(link, f" (merged into the body of joint {j.name!r})")

@@ -28,7 +28,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from felnn.plant.arm import ArmModel, load_urdf
 from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.bullet import BulletSim
-from felnn.plant.voltage_arm import MAX_CONTROL_DT, MAX_PAYLOAD, MAX_SUBSTEPS, VoltageArm, _positive_number
+from felnn.plant.voltage_arm import MAX_PAYLOAD, VoltageArm, _positive_number, physics_substeps
 
 __all__ = ["ROBOTS", "ArmPlant", "JointMotor"]
 
@@ -154,11 +154,7 @@ class ArmPlant(VoltageArm):
         physics_dt = _positive_number("physics_dt", physics_dt)
         control_dt = _positive_number("control_dt", control_dt)
         self.coulomb_width = _positive_number("coulomb_width", coulomb_width)
-        n_sub = round(control_dt / physics_dt)
-        if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
-            raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
-        if n_sub > MAX_SUBSTEPS or control_dt > MAX_CONTROL_DT:
-            raise ValueError(f"control_dt={control_dt!r} / physics_dt={physics_dt!r}: at most {MAX_SUBSTEPS} steps")
+        n_sub = physics_substeps(physics_dt, control_dt)
         if encoder_resolution is not None:
             encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt, self.control_dt, self._n_sub = physics_dt, control_dt, n_sub
@@ -167,7 +163,9 @@ class ArmPlant(VoltageArm):
         self.motors = self._make_motors(motors)
         m = self.motors
         self._vmax = [x.voltage_limit for x in m]
-        self._arrays = tuple(np.array([getattr(x, k) for x in m]) for k in ("armature", "gain", "viscous", "coulomb"))
+        # Per joint armature, gain, viscous and Coulomb terms, as floats for the step.
+        self._motor_lists = tuple([getattr(x, k) for x in m] for k in ("armature", "gain", "viscous", "coulomb"))
+        self._armature = np.array(self._motor_lists[0])
         self.payload = 0.0
         self._sim = BulletSim(self.arm.to_urdf(limits=False), physics_dt, self.arm.gravity)
         if len(self._sim.movable) != self.dof:
@@ -248,7 +246,7 @@ class ArmPlant(VoltageArm):
         # solve and array arithmetic by about 2x.
         sim = self._sim
         get_states, mass, bias, set_torques, step = sim.get_states, sim.mass_matrix, sim.bias, sim.set_torques, sim.step
-        arm, gain, visc, coul = (a.tolist() for a in self._arrays)
+        arm, gain, visc, coul = self._motor_lists
         n = self.dof
         idx = range(n)
         cv = [gain[i] * v[i] for i in idx]
@@ -256,14 +254,13 @@ class ArmPlant(VoltageArm):
         tanh = math.tanh
         zero = [0.0] * n
         diagonal = np.arange(n) * (n + 1)
-        arm_array = self._arrays[0]
         states = self._read_states()
         for _ in range(n_steps):
             q = [st[0] for st in states]
             w = [st[1] for st in states]
             u = [cv[i] - visc[i] * w[i] - coul[i] * tanh(w[i] * iw) for i in idx]
             m = np.array(mass(q))
-            m.flat[diagonal] += arm_array
+            m.flat[diagonal] += self._armature
             _, x, info = _dposv(m, np.subtract(u, bias(q, w, zero)))
             if info != 0:  # not positive definite to working precision: the general solve
                 x = np.linalg.solve(m, np.subtract(u, bias(q, w, zero)))

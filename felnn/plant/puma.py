@@ -33,6 +33,7 @@ from felnn.plant.voltage_arm import (
     MAX_SUBSTEPS,
     VoltageArm,
     _positive_number,
+    physics_substeps,
 )
 
 __all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "PAPER_PAYLOAD", "PumaPlant"]
@@ -77,14 +78,7 @@ class PumaPlant(VoltageArm):
         self._dof = dof
         physics_dt = _positive_number("physics_dt", physics_dt)
         control_dt = _positive_number("control_dt", control_dt)
-        n_sub = round(control_dt / physics_dt)
-        if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
-            raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
-        if n_sub > MAX_SUBSTEPS or control_dt > MAX_CONTROL_DT:
-            raise ValueError(
-                f"control_dt={control_dt!r} / physics_dt={physics_dt!r} gives {n_sub} physics steps per control "
-                f"period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
-            )
+        n_sub = physics_substeps(physics_dt, control_dt)
         if encoder_resolution is not None:
             encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt = float(physics_dt)

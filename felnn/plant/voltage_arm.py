@@ -11,7 +11,7 @@ import math
 
 import torch
 
-__all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "VoltageArm"]
+__all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "VoltageArm", "physics_substeps"]
 
 #: The largest payload the plant accepts (kg): twice the PUMA 260's rated 1 kg. More
 #: is not a load this arm can carry, and is refused rather than simulated.
@@ -33,6 +33,25 @@ def _positive_number(name: str, value) -> float:
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
     return float(value)
+
+
+def physics_substeps(physics_dt: float, control_dt: float) -> int:
+    """Physics steps per control period, checked: ``control_dt`` must be a whole
+    multiple of ``physics_dt``, with at most :data:`MAX_SUBSTEPS` steps and
+    ``control_dt`` at most :data:`MAX_CONTROL_DT` (both positive numbers already).
+
+    Raises:
+        ValueError: Naming both values.
+    """
+    n_sub = round(control_dt / physics_dt)
+    if n_sub < 1 or abs(n_sub * physics_dt - control_dt) > 1e-9 * control_dt:
+        raise ValueError(f"control_dt={control_dt!r} must be an integer multiple of physics_dt={physics_dt!r}")
+    if n_sub > MAX_SUBSTEPS or control_dt > MAX_CONTROL_DT:
+        raise ValueError(
+            f"control_dt={control_dt!r} / physics_dt={physics_dt!r} gives {n_sub} physics steps per control "
+            f"period; at most {MAX_SUBSTEPS}, with control_dt <= {MAX_CONTROL_DT} s"
+        )
+    return n_sub
 
 
 def _as_vector(name: str, value, n: int) -> list[float]:
