@@ -50,7 +50,7 @@ import torch
 from felnn import storage
 from felnn.storage import sha256_file
 
-__all__ = ["KINDS", "SymbolicBasis", "derive", "lumped_parameters", "symbolic_basis"]
+__all__ = ["KINDS", "SNAP", "SymbolicBasis", "derive", "lumped_parameters", "symbolic_basis"]
 
 #: Subsystem kinds, in the paper's order, plus friction (the motor model) and "mixed"
 #: (a subsystem merged across kinds, only with ``merge="all"``).
@@ -95,6 +95,98 @@ def lumped_parameters(chain) -> list[dict[str, float]]:
     return out
 
 
+def _snap(x: float) -> float:
+    # A URDF writes pi/2 as 1.5707963267949, whose cosine is 5e-15, not 0: such an entry
+    # would keep every term it multiplies alive, and the exact algebra would grow with
+    # no end. Entries within SNAP of 0 or +-1 are taken as exact; the arm this changes
+    # differs from the file's by less than SNAP (relative), far inside the tests' 1e-9.
+    for v in (0.0, 1.0, -1.0):
+        if abs(x - v) <= SNAP:
+            return v
+    return float(x)
+
+
+#: Frame and axis entries this close to 0 or +-1 are taken as exactly that.
+SNAP = 1e-10
+
+
+@dataclass(frozen=True)
+class _Description:
+    """What the derivation reads of an arm, from a Chain or a Kinematics alike.
+
+    ``rotations[i]``: joint i's fixed frame rotation at q = 0 (3x3 rows), None for the
+    identity; ``zeros[i]``: the link parameters known to be zero (structural), or None.
+    """
+
+    origins: tuple
+    axes: tuple
+    rotations: tuple
+    zeros: tuple | None
+    gravity: float
+
+    @property
+    def dof(self) -> int:
+        return len(self.axes)
+
+    def key(self) -> dict:
+        return {"origins": self.origins, "axes": self.axes, "rotations": self.rotations, "zeros": self.zeros,
+                "gravity": self.gravity}  # fmt: skip
+
+
+def _describe(arm, gravity: float | None, structural: bool | None) -> _Description:
+    desc = _normalized(arm, gravity, structural)
+    for i, axis in enumerate(desc.axes):
+        norm = sum(a * a for a in axis) ** 0.5
+        if abs(norm - 1.0) > 1e-9:
+            raise ValueError(
+                f"the axis of joint {i + 1} must have unit length, got {tuple(axis)!r} (length {norm:.6g})"
+            )
+    return desc
+
+
+def _normalized(arm, gravity: float | None, structural: bool | None) -> _Description:
+    """Normalize a :class:`~felnn.plant.chain.Chain`, a :class:`felnn.kinematics.Kinematics`,
+    an :class:`~felnn.plant.arm.ArmModel` or a plant holding one of them."""
+    from felnn.kinematics import Kinematics
+
+    arm = getattr(arm, "chain", arm)  # a plant
+    if hasattr(arm, "kinematics") and not isinstance(arm, Kinematics):
+        arm = arm.kinematics()  # an ArmModel: only its kinematics
+    if isinstance(arm, Kinematics):
+        if structural:
+            raise ValueError(
+                "structural=True needs the arm's inertial description (a Chain); a Kinematics has none: "
+                "use structural=False"
+            )
+        rotations, origins, axes = [], [], []
+        for t, z in zip(arm.origins, arm.axes, strict=True):
+            r = tuple(tuple(_snap(t[a][b]) for b in range(3)) for a in range(3))
+            rotations.append(None if r == ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)) else r)
+            origins.append(tuple(_snap(t[a][3]) for a in range(3)))
+            axes.append(tuple(_snap(x) for x in z))
+        g = arm.gravity if gravity is None else gravity
+        return _Description(tuple(origins), tuple(axes), tuple(rotations), None, float(g))
+    if not (hasattr(arm, "axes") and hasattr(arm, "origins") and hasattr(arm, "bodies")):
+        raise ValueError(
+            f"expected a Chain, a Kinematics, an ArmModel or a plant holding one, got {type(arm).__name__}"
+        )
+    structural = True if structural is None else structural
+    zeros = None
+    if structural:
+        zeros = tuple(tuple(k for k, v in p.items() if v == 0.0) for p in lumped_parameters(arm))
+    return _Description(tuple(tuple(o) for o in arm.origins), tuple(tuple(a) for a in arm.axes),
+                        (None,) * arm.dof, zeros, float(9.81 if gravity is None else gravity))  # fmt: skip
+
+
+def _link_parameters(arm) -> list[dict[str, float]]:
+    """:func:`lumped_parameters` of a Chain, or the same of an ArmModel's bodies."""
+    if not hasattr(arm, "dynamic_parameters"):
+        return lumped_parameters(arm)
+    # ArmModel rows are pinocchio's order: m, m c, Ixx, Ixy, Iyy, Ixz, Iyz, Izz.
+    order = ("m", "hx", "hy", "hz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
+    return [dict(zip(order, map(float, row), strict=True)) for row in arm.dynamic_parameters()]
+
+
 # ------------------------------------------------------------------ the derivation
 @dataclass(frozen=True)
 class Derivation:
@@ -125,11 +217,16 @@ class Derivation:
     rates: tuple[tuple[int, ...], ...]
 
 
-def _rotation(axis, c, s, one, zero):
-    """Rot(axis, q) for a coordinate axis, entries as ring elements."""
+def _rotation(axis, c, s, one, zero, const):
+    """Rot(axis, q), entries as ring elements: by sign pattern for a coordinate axis,
+    else Rodrigues' I + s K + (1 - c) K^2 with K = [axis]x in exact rationals."""
     x, y, z = (round(a) for a in axis)
-    if sorted(abs(v) for v in (x, y, z)) != [0, 0, 1] or any(abs(a - round(a)) > 1e-12 for a in axis):
-        raise ValueError(f"joint axes must be coordinate axes (e.g. (0, 1, 0)), got {tuple(axis)!r}")
+    if sorted(abs(v) for v in (x, y, z)) != [0, 0, 1] or any(abs(a - round(a)) > 0 for a in axis):
+        kx, ky, kz = const(axis)
+        k = [[zero, -kz, ky], [kz, zero, -kx], [-ky, kx, zero]]
+        k2 = [[sum((k[r][m] * k[m][col] for m in range(3)), zero) for col in range(3)] for r in range(3)]
+        return [[(one if r == col else zero) + s * k[r][col] + (one - c) * k2[r][col] for col in range(3)]
+                for r in range(3)]  # fmt: skip
     if x:
         return [[one, zero, zero], [zero, c, -x * s], [zero, x * s, c]]
     if y:
@@ -157,19 +254,20 @@ def _form(merge: str, angle_sums: bool | None, eliminate: str | None) -> tuple[s
     )
 
 
-def _angle_groups(chain, angle_sums: bool) -> tuple[tuple[int, ...], ...]:
-    """Joints summed into each trig atom's angle: (i,) alone, or a run of parallel axes."""
+def _angle_groups(desc: _Description, angle_sums: bool) -> tuple[tuple[int, ...], ...]:
+    """Joints summed into each trig atom's angle: (i,) alone, or a run of parallel axes
+    (the same axis, no fixed rotation between them: their rotations commute)."""
     groups = []
-    for i in range(chain.dof):
-        same = i > 0 and tuple(chain.axes[i]) == tuple(chain.axes[i - 1])
+    for i in range(desc.dof):
+        same = i > 0 and desc.rotations[i] is None and tuple(desc.axes[i]) == tuple(desc.axes[i - 1])
         groups.append((*groups[-1], i) if angle_sums and same else (i,))
     return tuple(groups)
 
 
 def derive(
     chain,
-    gravity: float = 9.81,
-    structural: bool = True,
+    gravity: float | None = None,
+    structural: bool | None = None,
     merge: str = "compact",
     angle_sums: bool | None = None,
     eliminate: str | None = None,
@@ -177,9 +275,15 @@ def derive(
     """The symbolic Newton-Euler derivation for ``chain`` (see the module docstring).
 
     Args:
-        chain: The arm (:class:`felnn.plant.chain.Chain`).
-        gravity: Gravitational acceleration along -z (m/s^2).
-        structural: Treat parameters that are exactly zero in ``chain`` as zero.
+        chain: The arm: a :class:`felnn.plant.chain.Chain`, or any arm's
+            :class:`felnn.kinematics.Kinematics` (general joint origins, fixed frame
+            rotations and unit axes; an :class:`~felnn.plant.arm.ArmModel` or a plant is
+            read through its kinematics). Frame and axis entries within :data:`SNAP` of
+            0 or +-1 are taken as exact.
+        gravity: Gravitational acceleration along -z (m/s^2); default the Kinematics'
+            own, or 9.81.
+        structural: Treat parameters that are exactly zero in ``chain`` as zero
+            (default: True for a Chain; a Kinematics knows no inertia, so False).
         merge: Which terms become one subsystem.
 
             - ``"compact"``: only what a trig or rate identity makes one term,
@@ -207,13 +311,13 @@ def derive(
     from sympy.polys.rings import ring
 
     t0 = time.perf_counter()
-    n = chain.dof
-    angles = _angle_groups(chain, angle_sums)
-    lumped = lumped_parameters(chain)
+    desc = chain if isinstance(chain, _Description) else _describe(chain, gravity, structural)
+    n = desc.dof
+    angles = _angle_groups(desc, angle_sums)
     params = []
     for i in range(n):
         for name in LINK_PARAMETERS:
-            if structural and name != "m" and lumped[i][name] == 0.0:
+            if desc.zeros is not None and name != "m" and name in desc.zeros[i]:
                 continue
             params.append(f"{name}{i + 1}")
     params += [f"{name}{i + 1}" for i in range(n) for name in MOTOR_PARAMETERS]
@@ -276,10 +380,15 @@ def derive(
             cr, sr = reduce(c[i] * c[i - 1] + s[i] * s[i - 1]), reduce(s[i] * c[i - 1] - c[i] * s[i - 1])
         else:
             cr, sr = c[i], s[i]
-        rots.append(_rotation(chain.axes[i], cr, sr, one, zero))
-    axes = [const(chain.axes[i]) for i in range(n)]
-    origins = [const(chain.origins[i]) for i in range(n)]
-    g = _rational(gravity)
+        rot = _rotation(desc.axes[i], cr, sr, one, zero, const)
+        if desc.rotations[i] is not None:  # the fixed frame rotation, then the joint's
+            r0 = [const(row) for row in desc.rotations[i]]
+            rot = [[reduce(sum((r0[r][m] * rot[m][col] for m in range(3)), zero)) for col in range(3)]
+                   for r in range(3)]  # fmt: skip
+        rots.append(rot)
+    axes = [const(desc.axes[i]) for i in range(n)]
+    origins = [const(desc.origins[i]) for i in range(n)]
+    g = _rational(desc.gravity)
     w, dw, dv = [zero] * 3, [zero] * 3, [zero, zero, R(QQ(g.numerator, g.denominator))]
     frames = []
     for i in range(n):
@@ -672,13 +781,10 @@ def _cached_module(folder: Path, stem: str) -> Path | None:
     return None
 
 
-def _description_key(chain, gravity: float, structural: bool, form: tuple[str, bool, str]) -> str:
+def _description_key(desc: _Description, form: tuple[str, bool, str]) -> str:
     text = json.dumps(
-        {"origins": chain.origins, "axes": chain.axes, "structural": structural, "gravity": gravity, "form": form,
-         "zeros": [[k for k, v in p.items() if v == 0.0] for p in lumped_parameters(chain)] if structural else None,
-         "version": _GENERATOR_VERSION, "source": _GENERATOR_SOURCE},
-        sort_keys=True,
-    )  # fmt: skip
+        {**desc.key(), "form": form, "version": _GENERATOR_VERSION, "source": _GENERATOR_SOURCE}, sort_keys=True
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -780,9 +886,17 @@ class SymbolicBasis:
         return voltages
 
     def true_weights(self, chain, motors, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
-        """Weights (V per unit subsystem) for a chain and its motors (``MotorParams``)."""
+        """Weights (V per unit subsystem) for an arm and its motors.
+
+        Args:
+            chain: The arm's inertial description: a :class:`felnn.plant.chain.Chain` or
+                an :class:`~felnn.plant.arm.ArmModel` (``plant.chain`` either way).
+            motors: Per joint, anything with ``armature``, ``viscous``, ``coulomb`` and
+                ``gain`` (:class:`felnn.MotorParams`, ``JointMotor``).
+            dtype: Of the result.
+        """
         values = {}
-        for i, p in enumerate(lumped_parameters(chain)):
+        for i, p in enumerate(_link_parameters(chain)):
             values.update({f"{k}{i + 1}": v for k, v in p.items()})
         for i, m in enumerate(motors):
             values.update({f"A{i + 1}": m.armature, f"B{i + 1}": m.viscous, f"Fc{i + 1}": m.coulomb})
@@ -803,8 +917,8 @@ class SymbolicBasis:
 def symbolic_basis(
     chain,
     *,
-    gravity: float = 9.81,
-    structural: bool = True,
+    gravity: float | None = None,
+    structural: bool | None = None,
     merge: str = "compact",
     angle_sums: bool | None = None,
     eliminate: str | None = None,
@@ -815,11 +929,14 @@ def symbolic_basis(
     """Derive (or load from the cache) the subsystem basis of ``chain``.
 
     Args:
-        chain: A :class:`felnn.plant.chain.Chain` (revolute joints about coordinate axes,
-            link frames parallel to the world at q = 0), or a plant with a ``chain``
-            attribute such as :class:`felnn.PumaPlant`.
-        gravity: Gravitational acceleration along -z (m/s^2).
-        structural: Treat parameters that are exactly zero in ``chain`` as zero.
+        chain: A :class:`felnn.plant.chain.Chain`, any arm's
+            :class:`felnn.kinematics.Kinematics`, an :class:`~felnn.plant.arm.ArmModel`,
+            or a plant holding one (:class:`felnn.PumaPlant`, :class:`felnn.ArmPlant`);
+            see :func:`derive`.
+        gravity: Gravitational acceleration along -z (m/s^2); default the Kinematics'
+            own, or 9.81.
+        structural: Treat parameters that are exactly zero in ``chain`` as zero
+            (default True for a Chain, False, the only choice, for the others).
         merge: ``"compact"`` (the paper's form; Table 1 on the 3-DOF PUMA), ``"kind"``,
             ``"all"`` or ``"none"`` (see :func:`derive`).
         angle_sums: Trig atoms of parallel joints in absolute angles, C23 = cos(q2 + q3)
@@ -835,18 +952,16 @@ def symbolic_basis(
     """
     if not sign_width > 0:
         raise ValueError(f"sign_width must be positive, got {sign_width!r}")
-    chain = getattr(chain, "chain", chain)
-    if not (hasattr(chain, "axes") and hasattr(chain, "origins") and hasattr(chain, "bodies")):
-        raise ValueError(f"expected a Chain or a plant with a .chain, got {type(chain).__name__}")
+    desc = _describe(chain, gravity, structural)
     form = _form(merge, angle_sums, eliminate)
-    key = _description_key(chain, gravity, structural, form)
+    key = _description_key(desc, form)
     folder = Path(cache_dir) if cache_dir is not None else storage.cache_dir("basis")
     folder.mkdir(parents=True, exist_ok=True)
-    stem = f"basis_{chain.dof}dof_{key}"
+    stem = f"basis_{desc.dof}dof_{key}"
     path = None if regenerate else _cached_module(folder, stem)
     seconds = 0.0
     if path is None:
-        derivation = derive(chain, gravity, structural, *form)
+        derivation = derive(desc, None, None, *form)
         seconds = derivation.seconds
         text = _render(derivation, key).encode("utf-8")
         path = storage.atomic_write_bytes(folder / f"{stem}.{hashlib.sha256(text).hexdigest()}.py", text)

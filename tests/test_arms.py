@@ -16,6 +16,7 @@ from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.chain import puma260_chain
 from felnn.plant.urdf import chain_to_urdf
 from felnn.regressor import joint_torque_regressor, regressor_basis
+from felnn.symbolic import symbolic_basis
 
 pin = pytest.importorskip("pinocchio")
 
@@ -56,6 +57,16 @@ def _pinocchio(path: str, arm, payload: float = 0.0):
             payload, np.zeros(3), np.zeros((3, 3))
         )
     return model
+
+
+def _pinocchio_voltage(model, plant, q, qd, qdd) -> np.ndarray:
+    """pinocchio's RNEA plus the plant's motor model: the voltage (n, dof)."""
+    data = model.createData()
+    a, b, fc, c = (np.array([getattr(m, k) for m in plant.motors]) for k in ("armature", "viscous", "coulomb", "gain"))
+    return np.stack([
+        (pin.rnea(model, data, _pin_q(model, x), y, z) + a * z + b * y + fc * np.tanh(y / plant.coulomb_width)) / c
+        for x, y, z in zip(q.numpy(), qd.numpy(), qdd.numpy())
+    ])  # fmt: skip
 
 
 def _states(arm, n: int, seed: int = 0, slow: bool = True):
@@ -204,13 +215,8 @@ def test_plant_truth_and_basis_weights_match_pinocchio_plus_the_motors(name, pay
         model = _pinocchio(path, plant.arm, payload)
         data = model.createData()
         q, qd, qdd = _states(plant.arm, 200)
-        a, b, fc, c = (
-            np.array([getattr(m, k) for m in plant.motors]) for k in ("armature", "viscous", "coulomb", "gain")
-        )
-        ref = np.stack([
-            (pin.rnea(model, data, x, y, z) + a * z + b * y + fc * np.tanh(y / plant.coulomb_width)) / c
-            for x, y, z in zip(q.numpy(), qd.numpy(), qdd.numpy())
-        ])  # fmt: skip
+        ref = _pinocchio_voltage(model, plant, q, qd, qdd)
+        a = np.array([m.armature for m in plant.motors])
         assert _rel(plant.inverse_dynamics(q, qd, qdd), ref) < PHYSICS_RTOL
         phi, w = plant.basis()(q, qd, qdd), plant.true_weights()
         v = torch.stack([f @ wj for f, wj in zip(phi, w)], -1)
@@ -479,3 +485,32 @@ def test_the_plant_has_no_joint_stops_and_stays_exact_past_a_limit():
         state = plant.get_state()
         assert state["q"][1] > plant.limits[1][1]
         plant.set_state(state)  # a saved state past a limit restores
+
+
+# ---------------------------------------------------------------------- symbolic basis
+@pytest.mark.parametrize("payload", [0.0, 0.5])
+@pytest.mark.parametrize("name", ["synthetic", "panda", pytest.param("iiwa", marks=pytest.mark.slow)])
+def test_the_symbolic_basis_of_any_frames_matches_pinocchio(name, payload, tmp_path):
+    """The generator on general frames: the synthetic arm's rpy origins and oblique axes,
+    the Panda's frames turned by +-pi/2 (snapped), the iiwa's seven joints."""
+    if name == "synthetic":
+        path, end = _synthetic_urdf(tmp_path), "l3"
+    else:
+        path, end = _robot(name, tmp_path)
+    with ArmPlant(path, end_link=end) as plant:
+        basis = symbolic_basis(plant, merge="kind")
+        if payload:
+            plant.attach_payload(payload)
+        q, qd, qdd = _states(plant.arm, 200)
+        ref = _pinocchio_voltage(_pinocchio(path, plant.arm, payload), plant, q, qd, qdd)
+        w = basis.true_weights(plant.chain, plant.motors)
+        v = torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
+        assert _rel(v, ref) < PHYSICS_RTOL
+
+
+def test_the_symbolic_basis_reads_only_kinematics_of_a_general_arm():
+    with ArmPlant.preset("panda") as plant:
+        with pytest.raises(ValueError, match="structural=True needs"):
+            symbolic_basis(plant, structural=True)
+        with pytest.raises(ValueError, match="expected a Chain, a Kinematics"):
+            symbolic_basis(object())

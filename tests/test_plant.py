@@ -302,3 +302,39 @@ def test_urdf_is_generated_from_parameters():
     assert repr(p.upper_arm_link.mass) in text
     assert repr(p.shoulder_offset) in text
     assert 'ixy="0"' in text
+
+
+def test_puma_plant_reproduces_its_stored_fingerprint_bit_for_bit():
+    """PumaPlant, now a configuration of ArmPlant, steps and learns exactly as the plant
+    that produced the published PUMA numbers (tests/data/puma_reference.json)."""
+    import json
+
+    import puma_reference
+
+    stored = json.loads(puma_reference.REFERENCE.read_text())
+    now = puma_reference.fingerprint()
+    assert {k: now[k] == stored[k] for k in stored} == dict.fromkeys(stored, True)
+
+
+@pytest.mark.parametrize("dof", [3, 6])
+@pytest.mark.parametrize("payload", [0.0, 0.315])
+def test_the_general_arm_truth_agrees_with_the_puma_truth(rng, dof, payload):
+    """Two Newton-Euler codes written apart: the PUMA's chain model (rne.py) and the
+    general arm's (arm_dynamics.py, on the ArmModel the PUMA is configured as)."""
+    with PumaPlant(dof=dof) as plant:
+        assert isinstance(plant, felnn.ArmPlant)
+        if payload:
+            plant.attach_payload(payload)
+        q = (torch.rand(50, dof, generator=rng, dtype=torch.float64) * 2 - 1) * 1.5
+        qd = torch.randn(50, dof, generator=rng, dtype=torch.float64)
+        qdd = torch.randn(50, dof, generator=rng, dtype=torch.float64) * 3
+        puma = plant.inverse_dynamics(q, qd, qdd)
+        general = felnn.ArmPlant.inverse_dynamics(plant, q, qd, qdd)
+        assert rel_err(general, puma) < PHYSICS_RTOL
+        v = torch.randn(50, dof, generator=rng, dtype=torch.float64) * 3
+        assert (
+            rel_err(felnn.ArmPlant.forward_dynamics(plant, q, qd, v), plant.forward_dynamics(q, qd, v)) < PHYSICS_RTOL
+        )
+        a, _, _, _ = motor_vectors(plant.params, motors=plant.params.motors_for(dof))
+        m = mass_matrix(plant.chain, q) + torch.diag(a)
+        assert rel_err(plant.mass_matrix(q), m) < PHYSICS_RTOL

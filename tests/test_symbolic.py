@@ -302,8 +302,8 @@ def test_generator_rejects_what_it_cannot_do():
     skew = Chain(
         origins=((0.0, 0.0, 0.0),), axes=((0.6, 0.8, 0.0),), bodies=(puma260_chain(Puma260Params()).bodies[0],)
     )
-    with pytest.raises(ValueError, match="coordinate axes"):
-        derive(skew)
+    with pytest.raises(ValueError, match="joint 1 must have unit length"):
+        derive(Chain(origins=skew.origins, axes=((0.6, 0.9, 0.0),), bodies=skew.bodies))
     with pytest.raises(ValueError, match="merge must be one of"):
         derive(puma260_chain(Puma260Params()), merge="some")
     with pytest.raises(ValueError, match="expected a Chain.*str"):
@@ -312,6 +312,26 @@ def test_generator_rejects_what_it_cannot_do():
         symbolic_basis(puma260_chain(Puma260Params()), eliminate="tan")
     with pytest.raises(ValueError, match="angle_sums must be.*'yes'"):
         derive(puma260_chain(Puma260Params()), angle_sums="yes")
+
+
+def test_an_oblique_axis_derives_and_matches_newton_euler(tmp_path):
+    """Joint axes off the coordinate axes (Rodrigues' rotation in exact rationals),
+    against the chain's independent Newton-Euler model."""
+    from types import SimpleNamespace
+
+    from felnn.plant.chain import Chain
+    from felnn.plant.rne import rne
+
+    puma = puma260_chain(Puma260Params())
+    chain = Chain(origins=puma.origins, axes=((0.0, 0.0, 1.0), (0.6, 0.8, 0.0), (0.0, 0.6, -0.8)), bodies=puma.bodies)
+    basis = symbolic_basis(chain, merge="kind", cache_dir=tmp_path)
+    motor = SimpleNamespace(armature=0.0, viscous=0.0, coulomb=0.0, gain=1.0)
+    w = basis.true_weights(chain, [motor] * 3)
+    g = torch.Generator().manual_seed(3)
+    q, qd, qdd = (torch.randn(100, 3, generator=g, dtype=torch.float64) for _ in range(3))
+    v = torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
+    ref = rne(chain, q, qd, qdd, 9.81)
+    assert ((v - ref).abs().max() / ref.abs().max()).item() < PHYSICS_RTOL
 
 
 def test_lumped_parameters_match_the_bodies():

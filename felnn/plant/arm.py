@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ArmBody", "ArmJoint", "ArmModel", "URDFError", "load_urdf"]
+__all__ = ["ArmBody", "ArmJoint", "ArmModel", "URDFError", "arm_from_chain", "load_urdf"]
 
 
 class URDFError(ValueError):
@@ -177,6 +177,32 @@ class ArmModel:
             parent = link
         parts.append("</robot>\n")
         return "".join(parts)
+
+
+def arm_from_chain(chain, limits, *, effort, velocity, gravity: float = 9.81, name: str = "arm") -> ArmModel:
+    """The :class:`ArmModel` of a :class:`felnn.plant.chain.Chain` (frames parallel to
+    the world at q = 0), each link's bodies merged into one.
+
+    Args:
+        chain: The chain.
+        limits: (lower, upper) per joint (rad).
+        effort: Effort limit per joint (N m).
+        velocity: Velocity limit per joint (rad/s).
+        gravity: Gravitational acceleration along -z (m/s^2).
+        name: Robot name.
+    """
+    joints, bodies = [], []
+    for i in range(chain.dof):
+        origin = np.eye(4)
+        origin[:3, 3] = chain.origins[i]
+        lo, hi = limits[i]
+        joints.append(ArmJoint(f"joint{i + 1}", _as_tuple4(origin), tuple(float(a) for a in chain.axes[i]),
+                               float(lo), float(hi), float(velocity[i]), float(effort[i])))  # fmt: skip
+        parts = [
+            (b.mass, np.array(b.com, dtype=float), np.diag(np.array(b.inertia, dtype=float))) for b in chain.bodies[i]
+        ]
+        bodies.append(_body(*_combine(parts), tuple(b.name for b in chain.bodies[i])))
+    return ArmModel(name, tuple(joints), tuple(bodies), "base", chain.bodies[-1][0].name, float(gravity))
 
 
 def _f3(v) -> str:

@@ -147,10 +147,7 @@ class ArmPlant(VoltageArm):
         gravity: float = 9.81,
         coulomb_width: float = 0.05,
     ) -> None:
-        if isinstance(urdf, ArmModel):
-            self._nominal = urdf
-        else:
-            self._nominal = load_urdf(urdf, end_link, gravity=gravity)
+        nominal = urdf if isinstance(urdf, ArmModel) else load_urdf(urdf, end_link, gravity=gravity)
         physics_dt = _positive_number("physics_dt", physics_dt)
         control_dt = _positive_number("control_dt", control_dt)
         self.coulomb_width = _positive_number("coulomb_width", coulomb_width)
@@ -159,7 +156,7 @@ class ArmPlant(VoltageArm):
             encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt, self.control_dt, self._n_sub = physics_dt, control_dt, n_sub
         self.encoder_resolution = encoder_resolution
-        self.arm = self._nominal
+        self._nominal = self.arm = nominal
         self.motors = self._make_motors(motors)
         m = self.motors
         self._vmax = [x.voltage_limit for x in m]
@@ -167,7 +164,7 @@ class ArmPlant(VoltageArm):
         self._motor_lists = tuple([getattr(x, k) for x in m] for k in ("armature", "gain", "viscous", "coulomb"))
         self._armature = np.array(self._motor_lists[0])
         self.payload = 0.0
-        self._sim = BulletSim(self.arm.to_urdf(limits=False), physics_dt, self.arm.gravity)
+        self._sim = self._new_sim()
         if len(self._sim.movable) != self.dof:
             raise RuntimeError(f"PyBullet found {len(self._sim.movable)} revolute joints, the arm has {self.dof}")
         self._basis = None
@@ -175,6 +172,25 @@ class ArmPlant(VoltageArm):
         self._steps = 0
         self._last_list = [0.0] * self.dof
         self.reset(self._rest_pose())
+
+    #: The n-joint step: ``"floats"`` (Python floats and LAPACK's Cholesky solve, the
+    #: faster) or ``"arrays"`` (numpy arrays and its LU solve). Both are exact to
+    #: rounding; they differ in the last bits (numpy's tanh is not math.tanh).
+    _step_kind = "floats"
+
+    def _new_sim(self) -> BulletSim:
+        """A fresh PyBullet world of the arm as it is now (payload included)."""
+        return BulletSim(self.arm.to_urdf(limits=False), self.physics_dt, self.arm.gravity)
+
+    @property
+    def max_payload(self) -> float:
+        """The largest payload :meth:`attach_payload` accepts (kg): :data:`MAX_PAYLOAD`
+        or a fifth of the arm's mass, whichever is more."""
+        return max(MAX_PAYLOAD, 0.2 * sum(b.mass for b in self._nominal.bodies))
+
+    def _with_payload(self, mass: float) -> ArmModel:
+        """The arm description carrying ``mass`` (kg) at the last joint's frame origin."""
+        return self._nominal.with_payload(mass) if mass else self._nominal
 
     @classmethod
     def preset(cls, name: str, **kwargs) -> ArmPlant:
@@ -241,6 +257,10 @@ class ArmPlant(VoltageArm):
         return self._quantize(self._advance(v, self._n_sub))
 
     def _advance(self, v: list[float], n_steps: int) -> list[float]:
+        if self.dof == 3:
+            return self._advance3(*v, n_steps)
+        if self._step_kind == "arrays":
+            return self._advance_arrays(v, n_steps)
         # Python floats for the vectors and LAPACK's Cholesky solve (A + M is symmetric
         # positive definite) for the one matrix: at 7 joints this beats numpy's general
         # solve and array arithmetic by about 2x.
@@ -261,9 +281,10 @@ class ArmPlant(VoltageArm):
             u = [cv[i] - visc[i] * w[i] - coul[i] * tanh(w[i] * iw) for i in idx]
             m = np.array(mass(q))
             m.flat[diagonal] += self._armature
-            _, x, info = _dposv(m, np.subtract(u, bias(q, w, zero)))
+            r = np.subtract(u, bias(q, w, zero))
+            _, x, info = _dposv(m, r)
             if info != 0:  # not positive definite to working precision: the general solve
-                x = np.linalg.solve(m, np.subtract(u, bias(q, w, zero)))
+                x = np.linalg.solve(m, r)
             x = x.tolist()
             set_torques(forces=[u[i] - arm[i] * x[i] for i in idx])
             step()
@@ -272,20 +293,89 @@ class ArmPlant(VoltageArm):
         self._states = states
         return [st[0] for st in states]
 
+    def _advance_arrays(self, v: list[float], n_steps: int) -> list[float]:
+        sim = self._sim
+        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
+        set_torques, step = sim.set_torques, sim.step
+        arm, gain, visc, coul = (np.array(x) for x in self._motor_lists)
+        cv = gain * np.array(v)
+        iw = 1.0 / self.coulomb_width
+        zero = [0.0] * self.dof
+        states = self._read_states()
+        for _ in range(n_steps):
+            q = [st[0] for st in states]
+            w = np.array([st[1] for st in states])
+            u = cv - visc * w - coul * np.tanh(w * iw)
+            m = np.array(mass_matrix(q))
+            m[np.diag_indices_from(m)] += arm
+            x = np.linalg.solve(m, u - np.array(bias(q, w.tolist(), zero)))
+            set_torques(forces=(u - arm * x).tolist())
+            step()
+            states = get_states()
+        self._steps += n_steps
+        self._states = states
+        return [st[0] for st in states]
+
+    def _advance3(self, v0: float, v1: float, v2: float, n: int) -> list[float]:
+        # Everything here is Python floats: for 3x3 work that beats any array call.
+        sim = self._sim
+        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
+        set_torques, step = sim.set_torques, sim.step
+        (a0, a1, a2), (g0, g1, g2), (b0, b1, b2), (f0, f1, f2) = self._motor_lists
+        cv0, cv1, cv2 = g0 * v0, g1 * v1, g2 * v2
+        iw = 1.0 / self.coulomb_width
+        tanh = math.tanh
+        zero = [0.0, 0.0, 0.0]
+        s0, s1, s2 = self._read_states()
+        for _ in range(n):
+            q = [s0[0], s1[0], s2[0]]
+            w0, w1, w2 = s0[1], s1[1], s2[1]
+            u0 = cv0 - b0 * w0 - f0 * tanh(w0 * iw)
+            u1 = cv1 - b1 * w1 - f1 * tanh(w1 * iw)
+            u2 = cv2 - b2 * w2 - f2 * tanh(w2 * iw)
+            (m00, m01, m02), (_, m11, m12), (_, _, m22) = mass_matrix(q)
+            h0, h1, h2 = bias(q, [w0, w1, w2], zero)
+            m00 += a0
+            m11 += a1
+            m22 += a2
+            r0, r1, r2 = u0 - h0, u1 - h1, u2 - h2
+            # Symmetric 3x3 solve by cofactors.
+            c00 = m11 * m22 - m12 * m12
+            c01 = m02 * m12 - m01 * m22
+            c02 = m01 * m12 - m02 * m11
+            c11 = m00 * m22 - m02 * m02
+            c12 = m01 * m02 - m00 * m12
+            c22 = m00 * m11 - m01 * m01
+            inv_det = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+            x0 = (c00 * r0 + c01 * r1 + c02 * r2) * inv_det
+            x1 = (c01 * r0 + c11 * r1 + c12 * r2) * inv_det
+            x2 = (c02 * r0 + c12 * r1 + c22 * r2) * inv_det
+            set_torques(forces=[u0 - a0 * x0, u1 - a1 * x1, u2 - a2 * x2])
+            step()
+            s0, s1, s2 = get_states()
+        self._steps += n
+        # The read that ends this period starts the next one.
+        self._states = (s0, s1, s2)
+        return [s0[0], s1[0], s2[0]]
+
     # ------------------------------------------------------------------ payload
     def attach_payload(self, mass: float) -> None:
-        """A point mass (kg) at the last joint's frame origin, while running; replaces any."""
+        """A point mass (kg) on the last link, while running; replaces any (see
+        :meth:`_with_payload` for where it sits)."""
         if isinstance(mass, bool) or not isinstance(mass, (int, float)):
             raise TypeError(f"payload mass must be a number (kg), got {mass!r}")
-        top = max(MAX_PAYLOAD, 0.2 * sum(b.mass for b in self._nominal.bodies))
+        top = self.max_payload
         if not (math.isfinite(mass) and 0.0 <= mass <= top):
             raise ValueError(f"payload mass must be between 0 and {top:.3g} kg for this arm, got {mass!r}")
         q, qd = self.state()
         self.payload = float(mass)
-        self.arm = self._nominal.with_payload(mass) if mass else self._nominal
+        self.arm = self._with_payload(self.payload)
+        # A fresh client, not changeDynamics in place: PyBullet's mass-matrix and
+        # inverse-dynamics calls keep a cached model that changeDynamics does not
+        # update (docs/reference.md, section 2). The new client is made before the old
+        # one closes, so no freed address can be reused.
         old = self._sim
-        # A fresh client: PyBullet's dynamics caches ignore changeDynamics.
-        self._sim = BulletSim(self.arm.to_urdf(limits=False), self.physics_dt, self.arm.gravity)
+        self._sim = self._new_sim()
         self._sim.reset_joints(q.tolist(), qd.tolist())
         self._states = None
         old.close()
@@ -307,13 +397,27 @@ class ArmPlant(VoltageArm):
     def inverse_dynamics(self, q, qd, qdd) -> torch.Tensor:
         """Voltage (V) that realizes (q, qd, qdd) now (payload included), shapes (..., dof),
         by Newton-Euler plus the motor model; ignores the voltage limit."""
-        q, qd, qdd = self._tensors(q, qd, qdd)
-        batch = q.shape[:-1]
-        q, qd, qdd = (x.reshape(-1, self.dof) for x in (q, qd, qdd))
-        tau = rnea(self.arm.kinematics(), torch.tensor(self.arm.dynamic_parameters()), q, qd, qdd)
-        a, b, fc, c = self._motor_tensors()
-        v = (tau + a * qdd + b * qd + fc * torch.tanh(qd / self.coulomb_width)) / c
-        return v.reshape(*batch, self.dof)
+        return _motor_voltage(self.arm, self._motor_tensors(), self.coulomb_width, *self._tensors(q, qd, qdd))
+
+    def frozen_inverse_dynamics(self):
+        """:meth:`inverse_dynamics` of the arm as it is now, as a callable that a later
+        payload change does not affect (the computed-torque baseline's model)."""
+        arm, motors, width = self.arm, self._motor_tensors(), self.coulomb_width
+        tensors = self._tensors
+
+        def inverse_dynamics(q, qd, qdd):
+            return _motor_voltage(arm, motors, width, *tensors(q, qd, qdd))
+
+        return inverse_dynamics
+
+    def forward_dynamics(self, q, qd, voltage) -> torch.Tensor:
+        """Joint accelerations (rad/s^2) under ``voltage`` (V, no saturation), by the
+        independent model; shapes (..., dof)."""
+        q, qd, voltage = self._tensors(q, qd, voltage)
+        bias = self.inverse_dynamics(q, qd, torch.zeros_like(q))
+        gain = self._motor_tensors()[3]
+        rhs = (voltage - bias) * gain
+        return torch.linalg.solve(self.mass_matrix(q), rhs.unsqueeze(-1)).squeeze(-1)
 
     def mass_matrix(self, q) -> torch.Tensor:
         """(A + M(q)) (..., dof, dof): the arm's mass matrix plus the armature (kg m^2)."""
@@ -338,3 +442,13 @@ class ArmPlant(VoltageArm):
         a, b, fc, c = self._motor_tensors()
         w = self.basis().weights_for(torch.tensor(self.arm.dynamic_parameters()), a, b, fc, c)
         return tuple(x.to(dtype) for x in w)
+
+
+def _motor_voltage(arm: ArmModel, motors, coulomb_width: float, q, qd, qdd) -> torch.Tensor:
+    """Newton-Euler torque of ``arm`` plus the motor model, over the gains: V (..., dof)."""
+    batch, n = q.shape[:-1], q.shape[-1]
+    q, qd, qdd = (x.reshape(-1, n) for x in (q, qd, qdd))
+    tau = rnea(arm.kinematics(), torch.tensor(arm.dynamic_parameters()), q, qd, qdd)
+    a, b, fc, c = motors
+    v = (tau + a * qdd + b * qd + fc * torch.tanh(qd / coulomb_width)) / c
+    return v.reshape(*batch, n)

@@ -1,4 +1,4 @@
-"""The PUMA 260 plant: a PyBullet arm driven by motor voltage (Eq. 3).
+"""The PUMA 260 plant: :class:`felnn.ArmPlant` configured as the paper's arm.
 
 One physics step carries the motor model exactly (docs/reference.md, section 3):
 
@@ -10,15 +10,18 @@ One physics step carries the motor model exactly (docs/reference.md, section 3):
 
 PyBullet has no rotor inertia, so step 5 is how the armature A enters without leaking
 into other joints (pitfall 5). The voltage is a zero-order hold over ``control_dt``.
+
+What makes it the PUMA: the arm and motors of :class:`Puma260Params`, the payload at
+the hand, and a truth of its own, independent of the general arm's: the Newton-Euler
+model of :mod:`felnn.plant.rne` and the Table-1 (or generated 6-DOF) weights.
 """
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import torch
 
+from felnn.plant.arm import arm_from_chain
+from felnn.plant.arm_plant import ArmPlant, JointMotor
 from felnn.plant.bullet import BulletSim
 from felnn.plant.chain import puma260_chain
 from felnn.plant.ground_truth import forward_dynamics as _forward_dynamics
@@ -26,15 +29,7 @@ from felnn.plant.ground_truth import inverse_dynamics as _inverse_dynamics
 from felnn.plant.params import Puma260Params
 from felnn.plant.table1_weights import table1_true_weights
 from felnn.plant.urdf import chain_to_urdf
-from felnn.plant.voltage_arm import (
-    MAX_CONTROL_DT,
-    MAX_JOINT_SPEED,
-    MAX_PAYLOAD,
-    MAX_SUBSTEPS,
-    VoltageArm,
-    _positive_number,
-    physics_substeps,
-)
+from felnn.plant.voltage_arm import MAX_CONTROL_DT, MAX_JOINT_SPEED, MAX_PAYLOAD, MAX_SUBSTEPS
 
 __all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "PAPER_PAYLOAD", "PumaPlant"]
 
@@ -42,7 +37,7 @@ __all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "
 PAPER_PAYLOAD = 0.315
 
 
-class PumaPlant(VoltageArm):
+class PumaPlant(ArmPlant):
     """The basal three joints of a PUMA 260, simulated in PyBullet and driven by voltage.
 
     Args:
@@ -56,10 +51,16 @@ class PumaPlant(VoltageArm):
 
     Attributes:
         params: The parameters.
+        arm: The arm as an :class:`~felnn.plant.arm.ArmModel` (each link's bodies merged;
+            effort and velocity limits are the motors' stall torque and no-load speed).
+        motors: One :class:`~felnn.plant.arm_plant.JointMotor` per joint.
         control_dt: Control period (s).
         physics_dt: Physics step (s).
         payload: Mass of the point payload at the hand now (kg).
     """
+
+    # The published 6-DOF results were made with the array step.
+    _step_kind = "arrays"
 
     def __init__(
         self,
@@ -76,40 +77,48 @@ class PumaPlant(VoltageArm):
             raise TypeError(f"params must be a Puma260Params, got {type(params).__name__}")
         self.params = params if params is not None else Puma260Params()
         self._dof = dof
-        physics_dt = _positive_number("physics_dt", physics_dt)
-        control_dt = _positive_number("control_dt", control_dt)
-        n_sub = physics_substeps(physics_dt, control_dt)
-        if encoder_resolution is not None:
-            encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
-        self.physics_dt = float(physics_dt)
-        self.control_dt = float(control_dt)
-        self.encoder_resolution = encoder_resolution
-        self._n_sub = n_sub
-        self.payload = 0.0
         self._chain = puma260_chain(self.params, dof=dof)
         self._limits = self.params.limits_for(dof)
-        self._motors = self.params.motors_for(dof)
-        self._sim = BulletSim(chain_to_urdf(self._chain, limits=self._limits), physics_dt, self.params.gravity)
-        self._basis = None
-        m = self._motors
-        self._vmax = [mm.voltage_limit for mm in m]
-        self._arm = [mm.armature for mm in m]
-        self._visc = [mm.viscous for mm in m]
-        self._coul = [mm.coulomb for mm in m]
-        self._gain = [mm.gain for mm in m]
-        self._inv_width = 1.0 / self.params.coulomb_width
-        # The n-joint step works on arrays; the 3-joint one (_advance) on the lists above.
-        self._motor_arrays = tuple(np.array(x) for x in (self._arm, self._gain, self._visc, self._coul))
-        self._steps = 0
-        self._states = None
-        self._last_list = [0.0] * dof
-        self.reset()
+        self._puma_motors = self.params.motors_for(dof)
+        super().__init__(
+            self._arm_of(self._chain),
+            motors=[JointMotor.from_params(m) for m in self._puma_motors],
+            physics_dt=physics_dt,
+            control_dt=control_dt,
+            encoder_resolution=encoder_resolution,
+            coulomb_width=self.params.coulomb_width,
+        )
+
+    def _arm_of(self, chain):
+        m = self._puma_motors
+        return arm_from_chain(chain, self._limits, effort=[x.gain * x.voltage_limit for x in m],
+                              velocity=[x.gain * x.voltage_limit / x.viscous for x in m],
+                              gravity=self.params.gravity, name="puma260")  # fmt: skip
 
     def _new_sim(self) -> BulletSim:
-        urdf = chain_to_urdf(self._chain, limits=self._limits)
-        return BulletSim(urdf, self.physics_dt, self.params.gravity)
+        return BulletSim(chain_to_urdf(self._chain, limits=self._limits), self.physics_dt, self.params.gravity)
 
-    # ------------------------------------------------------------------ state
+    def _rest_pose(self) -> list[float]:
+        return [0.0] * self._dof
+
+    def _joint_label(self, j: int) -> str:
+        return f"joint {j + 1}"
+
+    @property
+    def max_payload(self) -> float:
+        """:data:`MAX_PAYLOAD` (kg): twice the PUMA 260's rated load."""
+        return MAX_PAYLOAD
+
+    def _with_payload(self, mass: float):
+        # The payload sits at the hand (3 DOF) or the flange (6 DOF), as in the paper.
+        self._chain = puma260_chain(self.params, mass, self._dof)
+        return self._arm_of(self._chain)
+
+    def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
+        """Attach a point mass (kg) at the hand, while running. Replaces any payload."""
+        super().attach_payload(mass)
+
+    # ------------------------------------------------------------------ description
     @property
     def dof(self) -> int:
         return self._dof
@@ -125,120 +134,16 @@ class PumaPlant(VoltageArm):
         payload: ground truth, for :func:`felnn.symbolic_basis`, tests and reports."""
         return self._chain
 
-    # ------------------------------------------------------------------ stepping
-    def step_list(self, voltage: list[float]) -> list[float]:
-        """:meth:`step` on Python floats in and out: the fast path of the learning loop."""
-        if len(voltage) != self._dof:
-            raise ValueError(f"voltage must have {self._dof} entries, got {voltage!r}")
-        if not all(math.isfinite(x) for x in voltage):
-            raise ValueError(f"voltage must be finite, got {voltage!r}")
-        if self._dof != 3:
-            v = [min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True)]
-            self._last_list = v
-            return self._quantize(self._advance_n(v, self._n_sub))
-        v0, v1, v2 = (min(max(x, -lim), lim) for x, lim in zip(voltage, self._vmax, strict=True))
-        self._last_list = [v0, v1, v2]
-        return self._quantize(self._advance(v0, v1, v2, self._n_sub))
-
-    def _advance_n(self, v: list[float], n_steps: int) -> list[float]:
-        # The same physics step as _advance, for any number of joints, with numpy's solve.
-        sim = self._sim
-        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
-        set_torques, step = sim.set_torques, sim.step
-        arm, gain, visc, coul = self._motor_arrays
-        cv = gain * np.array(v)
-        iw = self._inv_width
-        zero = [0.0] * self._dof
-        states = self._states if self._states is not None else get_states()
-        for _ in range(n_steps):
-            q = [st[0] for st in states]
-            w = np.array([st[1] for st in states])
-            u = cv - visc * w - coul * np.tanh(w * iw)
-            m = np.array(mass_matrix(q))
-            m[np.diag_indices_from(m)] += arm
-            x = np.linalg.solve(m, u - np.array(bias(q, w.tolist(), zero)))
-            set_torques(forces=(u - arm * x).tolist())
-            step()
-            states = get_states()
-        self._steps += n_steps
-        self._states = states
-        return [st[0] for st in states]
-
-    def _advance(self, v0: float, v1: float, v2: float, n: int) -> list[float]:
-        # Everything here is Python floats: for 3x3 work that beats any array call.
-        sim = self._sim
-        get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
-        set_torques, step = sim.set_torques, sim.step
-        a0, a1, a2 = self._arm
-        b0, b1, b2 = self._visc
-        f0, f1, f2 = self._coul
-        g0, g1, g2 = self._gain
-        cv0, cv1, cv2 = g0 * v0, g1 * v1, g2 * v2
-        iw = self._inv_width
-        tanh = math.tanh
-        zero = [0.0, 0.0, 0.0]
-        s0, s1, s2 = self._states if self._states is not None else get_states()
-        for _ in range(n):
-            q = [s0[0], s1[0], s2[0]]
-            w0, w1, w2 = s0[1], s1[1], s2[1]
-            u0 = cv0 - b0 * w0 - f0 * tanh(w0 * iw)
-            u1 = cv1 - b1 * w1 - f1 * tanh(w1 * iw)
-            u2 = cv2 - b2 * w2 - f2 * tanh(w2 * iw)
-            (m00, m01, m02), (_, m11, m12), (_, _, m22) = mass_matrix(q)
-            h0, h1, h2 = bias(q, [w0, w1, w2], zero)
-            m00 += a0
-            m11 += a1
-            m22 += a2
-            r0, r1, r2 = u0 - h0, u1 - h1, u2 - h2
-            # Symmetric 3x3 solve by cofactors.
-            c00 = m11 * m22 - m12 * m12
-            c01 = m02 * m12 - m01 * m22
-            c02 = m01 * m12 - m02 * m11
-            c11 = m00 * m22 - m02 * m02
-            c12 = m01 * m02 - m00 * m12
-            c22 = m00 * m11 - m01 * m01
-            inv_det = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
-            x0 = (c00 * r0 + c01 * r1 + c02 * r2) * inv_det
-            x1 = (c01 * r0 + c11 * r1 + c12 * r2) * inv_det
-            x2 = (c02 * r0 + c12 * r1 + c22 * r2) * inv_det
-            set_torques(forces=[u0 - a0 * x0, u1 - a1 * x1, u2 - a2 * x2])
-            step()
-            s0, s1, s2 = get_states()
-        self._steps += n
-        # The read that ends this period starts the next one.
-        self._states = (s0, s1, s2)
-        return [s0[0], s1[0], s2[0]]
-
-    # ------------------------------------------------------------------ payload
-    def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
-        """Attach a point mass (kg) at the hand, while running. Replaces any payload."""
-        if isinstance(mass, bool) or not isinstance(mass, (int, float)):
-            raise TypeError(f"payload mass must be a number (kg), got {mass!r}")
-        if not (math.isfinite(mass) and 0.0 <= mass <= MAX_PAYLOAD):
-            raise ValueError(f"payload mass must be between 0 and MAX_PAYLOAD={MAX_PAYLOAD} kg, got {mass!r}")
-        q, qd = self.state()
-        self.payload = float(mass)
-        self._chain = puma260_chain(self.params, self.payload, self._dof)
-        # A fresh client, not changeDynamics in place: PyBullet's mass-matrix and
-        # inverse-dynamics calls keep a cached model that changeDynamics does not
-        # update (pitfall 11; the tests caught it). The new client is made before the
-        # old one closes, so no freed address can be reused.
-        old = self._sim
-        self._sim = self._new_sim()
-        self._sim.reset_joints(q.tolist(), qd.tolist())
-        self._states = None
-        old.close()
-
     # ------------------------------------------------------------------ truth
     def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Voltage (V) that realizes (q, qd, qdd) now, by the independent Newton-Euler
-        model plus the motor model; shapes (..., dof). Ignores the voltage limit."""
-        return _inverse_dynamics(self.params, self._chain, *self._tensors(q, qd, qdd), motors=self._motors)
+        model of the chain plus the motor model; shapes (..., dof). Ignores the voltage limit."""
+        return _inverse_dynamics(self.params, self._chain, *self._puma_tensors(q, qd, qdd), motors=self._puma_motors)
 
     def frozen_inverse_dynamics(self):
         """:meth:`inverse_dynamics` of the arm as it is now, as a callable that a later
         payload change does not affect (the computed-torque baseline's model)."""
-        params, chain, motors, tensors = self.params, self._chain, self._motors, self._tensors
+        params, chain, motors, tensors = self.params, self._chain, self._puma_motors, self._puma_tensors
 
         def inverse_dynamics(q, qd, qdd):
             return _inverse_dynamics(params, chain, *tensors(q, qd, qdd), motors=motors)
@@ -248,10 +153,18 @@ class PumaPlant(VoltageArm):
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, voltage: torch.Tensor) -> torch.Tensor:
         """Joint accelerations (rad/s^2) under voltage (no saturation), by the
         independent model; shapes (..., dof)."""
-        return _forward_dynamics(self.params, self._chain, *self._tensors(q, qd, voltage), motors=self._motors)
+        return _forward_dynamics(
+            self.params, self._chain, *self._puma_tensors(q, qd, voltage), motors=self._puma_motors
+        )
 
-    def _tensors(self, *xs):
-        return _as_tensors(*xs, n=self._dof)
+    def _puma_tensors(self, *xs):
+        out = []
+        for x in xs:
+            t = torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x
+            if t.shape[-1:] != (self._dof,):
+                raise ValueError(f"expected shape (..., {self._dof}), got {tuple(t.shape)}")
+            out.append(t)
+        return out
 
     def true_weights(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
         """The exact weights for the current payload, with V = Phi . W.
@@ -262,7 +175,7 @@ class PumaPlant(VoltageArm):
         """
         if self._dof == 3:
             return table1_true_weights(self.params, self._chain, dtype)
-        return self.basis().true_weights(self._chain, self._motors, dtype)
+        return self.basis().true_weights(self._chain, self._puma_motors, dtype)
 
     def basis(self):
         """The subsystem basis that :meth:`true_weights` is the weight vector of.
@@ -273,7 +186,8 @@ class PumaPlant(VoltageArm):
         160 subsystems, the exact basis FEL learns fastest with), derived from the
         nominal description and cached on disk. Neither depends on the payload, which
         changes the weights only; a learner may use the basis, as the paper's learner
-        used Table 1.
+        used Table 1. The general arm's :class:`felnn.regressor.RegressorBasis` is
+        :func:`felnn.regressor_basis` ``(plant)``.
         """
         if self._basis is None:
             if self._dof == 3:
@@ -286,13 +200,3 @@ class PumaPlant(VoltageArm):
                 self._basis = symbolic_basis(puma260_chain(self.params, dof=self._dof), gravity=self.params.gravity,
                                              merge="kind", sign_width=self.params.coulomb_width)  # fmt: skip
         return self._basis
-
-
-def _as_tensors(*xs, n: int = 3):
-    out = []
-    for x in xs:
-        t = torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x
-        if t.shape[-1:] != (n,):
-            raise ValueError(f"expected shape (..., {n}), got {tuple(t.shape)}")
-        out.append(t)
-    return out

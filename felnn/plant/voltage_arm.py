@@ -1,8 +1,9 @@
 """What every simulated arm of felnn shares: a PyBullet world driven by motor voltage.
 
 :class:`VoltageArm` holds the state handling, measurement, stepping contract and
-lifecycle of :class:`felnn.PumaPlant` and :class:`felnn.ArmPlant`; a subclass gives its
-``dof``, ``limits``, rest pose, ``step_list`` (the physics step) and ``attach_payload``.
+lifecycle of :class:`felnn.ArmPlant` (and so of :class:`felnn.PumaPlant`, a
+configuration of it); a subclass gives its ``dof``, ``limits``, rest pose,
+``step_list`` (the physics step) and ``attach_payload``.
 """
 
 from __future__ import annotations
