@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from felnn.kinematics import Kinematics, forward_pass, skew
+from felnn.kinematics import Kinematics, forward_pass, skew, to_child
 
 __all__ = ["LINK_PARAMETERS", "MOTOR_PARAMETERS", "RegressorBasis", "joint_torque_regressor", "regressor_basis"]
 
@@ -32,7 +32,7 @@ MOTOR_PARAMETERS = ("A", "B", "Fc")
 
 
 def _inertia_map(x: torch.Tensor) -> torch.Tensor:
-    """(B, 3) -> (B, 3, 6): I x as a linear map of [Ixx, Ixy, Iyy, Ixz, Iyz, Izz]."""
+    """(..., 3) -> (..., 3, 6): I x as a linear map of [Ixx, Ixy, Iyy, Ixz, Iyz, Izz]."""
     x1, x2, x3 = x.unbind(-1)
     o = torch.zeros_like(x1)
     return torch.stack(
@@ -41,30 +41,87 @@ def _inertia_map(x: torch.Tensor) -> torch.Tensor:
     )  # fmt: skip
 
 
+def _body_wrench_map() -> torch.Tensor:
+    """(15, 60): the body's wrench regressor G (6, 10) as a linear map of [a, dw, w w^T].
+
+    A body moving with (w, dw, a) exerts on its frame the moment N @ pi and force F @ pi
+    of its parameters pi (10), with F = [a, [dw]x + [w]x^2, 0] and N = [0, -[a]x,
+    I(dw) + [w]x I(w)]: linear in a and dw and, through [w]x^2 = w w^T - |w|^2 1 and
+    [w]x I(w) = sum_ab w_a w_b [e_a]x I(e_b), in the nine products w w^T. So one matrix
+    product of 15 numbers per state gives G = [N; F], found here by probing unit inputs.
+    """
+    eye = torch.eye(3, dtype=torch.float64)
+    quad = [[skew(eye[a]) @ _inertia_map(eye[b]) for b in range(3)] for a in range(3)]
+    rows = []
+    for k in range(15):
+        x = torch.zeros(15, dtype=torch.float64)
+        x[k] = 1.0
+        acc, dw, ww = x[:3], x[3:6], x[6:].reshape(3, 3)
+        force = torch.cat([acc[:, None], skew(dw) + ww - torch.trace(ww) * eye, torch.zeros(3, 6, dtype=x.dtype)], 1)
+        moment = torch.cat(
+            [torch.zeros(3, 1, dtype=x.dtype), -skew(acc),
+             _inertia_map(dw) + sum(ww[a, b] * quad[a][b] for a in range(3) for b in range(3))], 1,
+        )  # fmt: skip
+        rows.append(torch.cat([moment, force], 0).reshape(60))
+    return torch.stack(rows)
+
+
+_WRENCH_MAP = _body_wrench_map()
+#: A basis keeps its regressor workspace between calls only up to this size: reuse saves
+#: zeroing fresh memory on every call, but a huge batch should not stay allocated.
+_MAX_WORKSPACE_BYTES = 64 * 2**20
+#: States per chunk of a CPU evaluation (see RegressorBasis.__call__).
+_CPU_CHUNK = 1024
+_WRENCH_MAPS: dict = {}
+
+
+def _wrench_map(device, dtype) -> torch.Tensor:
+    key = (torch.device(device), dtype)
+    if key not in _WRENCH_MAPS:
+        _WRENCH_MAPS[key] = _WRENCH_MAP.to(device=device, dtype=dtype)
+    return _WRENCH_MAPS[key]
+
+
 def joint_torque_regressor(kin: Kinematics, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
     """Y (B, n, 10 n) with tau = Y @ pi, pi the links' parameters stacked in
     :data:`LINK_PARAMETERS` order: the columns of pinocchio's
     ``computeJointTorqueRegressor``."""
-    fw = forward_pass(kin, q, qd, qdd)
+    out = q.new_zeros(q.shape[0], kin.dof, 10 * kin.dof)
+    _regressor_into(kin, q, qd, qdd, out)
+    return out
+
+
+def _regressor_into(kin: Kinematics, q, qd, qdd, out: torch.Tensor) -> None:
+    """Write the regressor's blocks j <= k into ``out`` (B, n, >= 10 n), whose entries
+    of row j, link k > j must already be zero (they are never written).
+
+    Block (j, k), the torque of joint j from link k's parameters, is S_j . G_k: G_k
+    (6, 10) the wrench map of body k (:func:`_body_wrench_map`) and S_j = [z_j; z_j x
+    (o_k - o_j)] joint j's axis as a unit twist seen at frame k's origin, in frame k.
+    The twists of all joints j <= k are carried outward one frame at a time, so that each
+    link costs one small batched product, not a wrench map pushed through every frame.
+    """
+    fw = forward_pass(kin, q, qd, qdd, rotations=False)
+    maps, kp, _ = kin.child_maps(q.device, q.dtype)
+    gmap = _wrench_map(q.device, q.dtype)
     n, batch = kin.dof, q.shape[0]
-    rows = []
-    wrench = None  # (B, 6, 10 (n - i)): the wrench on frame i of each outer body's parameters
-    for i in range(n - 1, -1, -1):
-        w, dw, a = fw["w"][i], fw["dw"][i], fw["a"][i]
-        k = torch.zeros(batch, 6, 10, dtype=q.dtype, device=q.device)
-        k[:, :3, 0] = a
-        k[:, :3, 1:4] = skew(dw) + skew(w) @ skew(w)
-        k[:, 3:, 1:4] = -skew(a)
-        k[:, 3:, 4:] = _inertia_map(dw) + skew(w) @ _inertia_map(w)
-        if wrench is not None:
-            rot, p = fw["R"][i + 1], fw["p"][i + 1]
-            f_out = rot @ wrench[:, :3]
-            m_out = rot @ wrench[:, 3:] + skew(p) @ f_out
-            wrench = torch.cat([k, torch.cat([f_out, m_out], 1)], 2)
+    zero = q.new_zeros(3)
+    w = torch.stack(fw["w"], 1)
+    inputs = torch.cat(
+        [torch.stack(fw["a"], 1), torch.stack(fw["dw"], 1), (w[..., :, None] * w[..., None, :]).reshape(batch, n, 9)], 2
+    )
+    wrench = (inputs @ gmap).reshape(batch, n, 6, 10)
+    twists = None  # (B, k + 1, 6): [angular | linear] of joints 0..k at frame k
+    for k in range(n):
+        own = torch.cat([fw["z"][k], zero]).expand(batch, 1, 6)
+        if twists is None:
+            twists = own
         else:
-            wrench = k
-        rows.append(torch.cat([q.new_zeros(batch, 10 * i), fw["z"][i] @ wrench[:, 3:]], 1))
-    return torch.stack(rows[::-1], 1)
+            ang, lin = twists[..., :3], twists[..., 3:]
+            moved = to_child(maps[k], torch.cat([ang, lin + ang @ kp[k]], 1), fw["c"][k], fw["s"][k])
+            m = ang.shape[1]
+            twists = torch.cat([torch.cat([moved[:, :m], moved[:, m:]], 2), own], 1)
+        out[:, : k + 1, 10 * k : 10 * k + 10] = torch.bmm(twists, wrench[:, k])
 
 
 class RegressorBasis:
@@ -109,6 +166,7 @@ class RegressorBasis:
         self.friction = bool(friction)
         self.sign_width = float(sign_width)
         self.reduce = bool(reduce)
+        self._workspace = None
         n = kinematics.dof
         self._n = n
         names = [f"{p}{i + 1}" for i in range(n) for p in LINK_PARAMETERS]
@@ -151,18 +209,28 @@ class RegressorBasis:
     def n_joints(self) -> int:
         return self._n
 
-    def _full(self, q, qd, qdd) -> torch.Tensor:
-        """(B, n, 13 n) (10 n without friction): the whole regressor in volts x C."""
-        y = joint_torque_regressor(self.kinematics, q, qd, qdd)
-        if not self.friction:
-            return y
-        n = self._n
-        motor = q.new_zeros(q.shape[0], n, 3 * n)
-        idx = torch.arange(n, device=q.device)
-        motor[:, idx, 3 * idx] = qdd
-        motor[:, idx, 3 * idx + 1] = qd
-        motor[:, idx, 3 * idx + 2] = torch.tanh(qd / self.sign_width)
-        return torch.cat([y, motor], 2)
+    def _full(self, q, qd, qdd, reuse: bool = False) -> torch.Tensor:
+        """(B, n, 13 n) (10 n without friction): the whole regressor in volts x C.
+
+        With ``reuse`` the result is a workspace that the next call overwrites: zeroed
+        once, since the entries that are zero for every state are never written.
+        """
+        n, batch = self._n, q.shape[0]
+        width = (13 if self.friction else 10) * n
+        key = (batch, q.dtype, q.device)
+        reuse = reuse and batch * n * width * q.element_size() <= _MAX_WORKSPACE_BYTES
+        if reuse and self._workspace is not None and self._workspace[0] == key:
+            y = self._workspace[1]
+        else:
+            y = q.new_zeros(batch, n, width)
+            if reuse:
+                self._workspace = (key, y)
+        _regressor_into(self.kinematics, q, qd, qdd, y)
+        if self.friction:
+            # Joint j's own motor columns (qdd_j, qd_j, sig_j): a diagonal of the motor block.
+            motor = y[:, :, 10 * n :].reshape(batch, n, n, 3).diagonal(dim1=1, dim2=2)
+            motor.copy_(torch.stack([qdd, qd, torch.tanh(qd / self.sign_width)], 1))
+        return y
 
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Subsystem outputs per joint, shapes (..., sizes[j]), from states (..., n)."""
@@ -172,11 +240,24 @@ class RegressorBasis:
                 raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
         q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
         batch = q.shape[:-1]
-        y = self._full(*(x.reshape(-1, n) for x in (q, qd, qdd)))
-        key = y.device
+        # The workspace is written in place, which autograd through the inputs forbids.
+        reuse = not (torch.is_grad_enabled() and any(x.requires_grad for x in (q, qd, qdd)))
+        q, qd, qdd = (x.reshape(-1, n) for x in (q, qd, qdd))
+        key = q.device
         if key not in self._index:
-            self._index[key] = [torch.tensor(c, dtype=torch.long, device=key) for c in self.columns]
-        return tuple(y[:, j, idx].reshape(*batch, len(idx)) for j, idx in enumerate(self._index[key]))
+            width = (13 if self.friction else 10) * n
+            flat = [j * width + c for j, cols in enumerate(self.columns) for c in cols]
+            self._index[key] = torch.tensor(flat, dtype=torch.long, device=key)
+        index = self._index[key]
+        # Every joint's columns by one gather, then views per joint; in chunks of states
+        # on the CPU, so that the recursion's intermediates stay in cache.
+        chunk = max(1, q.shape[0]) if (q.device.type != "cpu" or not reuse) else _CPU_CHUNK
+        picked = q.new_empty(q.shape[0], index.numel())
+        for start in range(0, q.shape[0], chunk):
+            part = slice(start, start + chunk)
+            y = self._full(q[part], qd[part], qdd[part], reuse=reuse)
+            torch.index_select(y.reshape(y.shape[0], -1), 1, index, out=picked[part])
+        return tuple(x.reshape(*batch, size) for x, size in zip(picked.split(self.sizes, 1), self.sizes, strict=True))
 
     def weights_for(self, parameters, armature=None, viscous=None, coulomb=None, gain=None) -> tuple[torch.Tensor, ...]:
         """The weight vectors that make ``basis(q, qd, qdd)[j] @ w[j]`` joint j's voltage.
