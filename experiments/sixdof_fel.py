@@ -87,7 +87,7 @@ results = {"train": args.train, "train_seconds": len(train) * train.dt, "basis":
 fig, ax = plt.subplots(figsize=(7, 4))
 for rule in args.rules.split(","):
     model = felnn.BasisInverseDynamics(basis)
-    config = ExperimentConfig(rule=rule, rule_tau=args.rule_tau, rls_delta=args.rls_delta)
+    config = ExperimentConfig(rule=rule, normalized={"tau": args.rule_tau}, rls={"delta": args.rls_delta})
     opt = felnn.make_learning_rule(config, model, train)
     with felnn.PumaPlant(dof=6) as p:
         h = felnn.run(p, model, pd, train, args.repetitions, opt, keep_traces=())

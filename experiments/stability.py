@@ -8,7 +8,6 @@ at which repetition, and the last joint-2 MSE relative to PD alone otherwise.
 """
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -20,11 +19,11 @@ from felnn.storage import atomic_write_json, atomic_write_text
 #: common tau for all weights (Table 2's are 100-3000 s).
 SWEEPS = {
     "paper": ("paper", "tau", [0.3, 1.0, 3.0, 10.0, 30.0], {}),
-    "normalized": ("normalized", "rule_tau", [0.1, 0.3, 1.0, 3.0, 10.0], {}),
-    "nlms": ("nlms", "nlms_mu", [0.01, 0.03, 0.1, 0.3, 1.0], {}),
-    "rls": ("rls", "rls_forgetting", [0.9, 0.98, 0.995, 0.9995, 0.99995], {}),
-    "rls_plain": ("rls", "rls_forgetting", [0.9, 0.98, 0.995], {"rls_regularized": False}),
-    "rls_delta": ("rls", "rls_delta", [0.003, 0.03, 0.3, 3.0], {}),
+    "normalized": ("normalized", "normalized.tau", [0.1, 0.3, 1.0, 3.0, 10.0], {}),
+    "nlms": ("nlms", "nlms.mu", [0.01, 0.03, 0.1, 0.3, 1.0], {}),
+    "rls": ("rls", "rls.forgetting", [0.9, 0.98, 0.995, 0.9995, 0.99995], {}),
+    "rls_plain": ("rls", "rls.forgetting", [0.9, 0.98, 0.995], {"rls.regularized": False}),
+    "rls_delta": ("rls", "rls.delta", [0.003, 0.03, 0.3, 3.0], {}),
 }
 
 ap = argparse.ArgumentParser()
@@ -43,7 +42,7 @@ for condition in ("exp2", "exp3"):
         pd_mse = felnn.run(plant, None, pd, train, 1).mse[0, 1].item()
     for rule, key, values, fixed in SWEEPS.values():
         for value in values:
-            config = dataclasses.replace(base, rule=rule, **fixed, **{key: value})
+            config = ExperimentConfig.from_dict({**base.to_dict(), "rule": rule, **fixed, key: value})
             model = felnn.BasisInverseDynamics()
             opt = felnn.make_learning_rule(config, model, train)
             with felnn.PumaPlant() as plant:

@@ -29,6 +29,7 @@ _EXPORTS = {
     "ExperimentConfig": "felnn.experiments",
     "FELController": "felnn.control",
     "FELOptimizer": "felnn.optim",
+    "FeedbackErrorRule": "felnn.optim",
     "History": "felnn.learning",
     "LinkParams": "felnn.plant",
     "MLPInverseDynamics": "felnn.models",
@@ -71,6 +72,7 @@ __all__ = [
     "ExperimentConfig",
     "FELController",
     "FELOptimizer",
+    "FeedbackErrorRule",
     "History",
     "JointMotor",
     "Kinematics",
@@ -135,7 +137,15 @@ if TYPE_CHECKING:  # static tools see the real imports
     from felnn.kinematics import Kinematics
     from felnn.learning import History, run
     from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
-    from felnn.optim import RULES, FELOptimizer, NLMSOptimizer, RLSOptimizer, fel_backward, make_optimizer
+    from felnn.optim import (
+        RULES,
+        FeedbackErrorRule,
+        FELOptimizer,
+        NLMSOptimizer,
+        RLSOptimizer,
+        fel_backward,
+        make_optimizer,
+    )
     from felnn.plant import (
         ROBOTS,
         ArmPlant,

@@ -24,7 +24,7 @@ from torch import nn
 from felnn.control import PDController
 from felnn.learning import History, _log, _start
 from felnn.models import BasisInverseDynamics
-from felnn.optim import FELOptimizer
+from felnn.optim import FeedbackErrorRule
 from felnn.trajectory import Trajectory
 
 __all__ = ["ComputedTorque", "direct_inverse_learning"]
@@ -65,7 +65,7 @@ def direct_inverse_learning(
     feedback: PDController,
     trajectory: Trajectory,
     repetitions: int,
-    optimizer: FELOptimizer,
+    optimizer: FeedbackErrorRule,
     writer=None,
     *,
     start_repetition: int = 0,

@@ -65,7 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--train", choices=("training", "exciting", "test"), help="training trajectory")
     r.add_argument(
         "--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
-        help="any ExperimentConfig field, parsed by its type, e.g. --set rls_forgetting=0.999 (repeatable)",
+        help="any ExperimentConfig field or rule option, parsed by its type, e.g. --set rls.forgetting=0.999 or "
+        "--set payload_mass=0.5 (repeatable)",
     )  # fmt: skip
     r.add_argument("--seed", type=int)
     r.add_argument("--payload-at", type=int, dest="payload_at")

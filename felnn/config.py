@@ -15,7 +15,8 @@ import math
 import os
 import re
 import typing
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 # The config is harness-side: it may know the plant's limits (the learner may not).
@@ -28,6 +29,7 @@ __all__ = [
     "IDENTITY_EXCLUDED",
     "MAX_PAYLOAD",
     "PRESETS",
+    "RULE_OPTIONS",
     "TABLE2_TAU",
     "TRAJECTORIES",
     "ConfigMismatchError",
@@ -49,6 +51,28 @@ TRAJECTORIES = ("training", "test", "exciting")
 #: Learning rules a config can name: the FEL family (:data:`felnn.RULES`), plus Adam fed
 #: with the same feedback-voltage gradient (a documented variant, not the paper's rule).
 CONFIG_RULES = ("paper", "normalized", "nlms", "rls", "adam")
+
+#: Each rule's own options and their defaults: the config field named after the rule
+#: holds a mapping of them (``rls={"forgetting": 0.999}``; ``--set rls.forgetting=0.999``).
+#: The paper's rule takes ``tau`` (and ``mlp_tau``) instead: Table 2 is its own field.
+RULE_OPTIONS = {
+    "normalized": {"tau": 3.0},
+    "nlms": {"mu": 0.03, "eps": 1.0},
+    "rls": {"forgetting": 0.9995, "delta": 0.03, "regularized": True},
+    "adam": {"lr": 1e-3},
+}
+
+#: The flat spellings the options had before they were grouped by rule, still read
+#: (with a warning) from saved configs, ``from_dict`` and ``--set``.
+LEGACY_OPTION_NAMES = {
+    "rule_tau": ("normalized", "tau"),
+    "nlms_mu": ("nlms", "mu"),
+    "nlms_eps": ("nlms", "eps"),
+    "rls_forgetting": ("rls", "forgetting"),
+    "rls_delta": ("rls", "delta"),
+    "rls_regularized": ("rls", "regularized"),
+    "adam_lr": ("adam", "lr"),
+}
 
 _MODELS = ("basis", "mlp")
 _VELOCITY_SOURCES = ("difference", "true")
@@ -166,16 +190,18 @@ class ExperimentConfig:
         mlp_hidden: Hidden width of the MLP (> 0).
         mlp_tau: Time constant for the MLP's parameters (s); tau applies to the basis.
         rule: Learning rule: ``"paper"`` (Eq. 2 with ``tau``), ``"normalized"`` (one
-            common ``rule_tau`` over RMS-normalized subsystems), ``"nlms"``, ``"rls"``
-            (both over normalized subsystems), or ``"adam"`` (Adam on the feedback-voltage
+            common tau over RMS-normalized subsystems), ``"nlms"``, ``"rls"`` (both over
+            normalized subsystems), or ``"adam"`` (Adam on the feedback-voltage
             gradient). The scales are the RMS sizes over the desired training trajectory.
-        rule_tau: Common time constant (s) of the ``"normalized"`` rule.
-        nlms_mu: NLMS step size per control period.
-        nlms_eps: NLMS regularizer (units of ||f / s||^2), >= 0.
-        rls_forgetting: RLS forgetting factor per control period, in (0, 1].
-        rls_delta: RLS initial covariance (V^2 per scaled weight^2).
-        rls_regularized: RLS forgets towards its prior (bounded covariance) or plainly.
-        adam_lr: Adam learning rate.
+        normalized: Options of the ``"normalized"`` rule: ``tau``, its common time
+            constant (s). Every rule's options are a mapping, missing ones at their
+            defaults (:data:`RULE_OPTIONS`).
+        nlms: NLMS options: ``mu``, the step size per control period; ``eps``, the
+            regularizer (units of ||f / s||^2, >= 0).
+        rls: RLS options: ``forgetting``, per control period, in (0, 1]; ``delta``, the
+            prior covariance (V^2 per scaled weight^2); ``regularized``, forget towards
+            the prior (bounded covariance) or plainly.
+        adam: Adam options: ``lr``, the learning rate.
         seed: Seed for torch and random (MLP initialization), 0 <= seed < 2^63.
         logdir: Root of the outputs.
         train: Training trajectory name (``"training"``, ``"exciting"`` or ``"test"``).
@@ -201,13 +227,10 @@ class ExperimentConfig:
     mlp_hidden: int = 64
     mlp_tau: float = 10.0
     rule: str = "paper"
-    rule_tau: float = 3.0
-    nlms_mu: float = 0.03
-    nlms_eps: float = 1.0
-    rls_forgetting: float = 0.9995
-    rls_delta: float = 0.03
-    rls_regularized: bool = True
-    adam_lr: float = 1e-3
+    normalized: dict = field(default_factory=lambda: dict(RULE_OPTIONS["normalized"]))
+    nlms: dict = field(default_factory=lambda: dict(RULE_OPTIONS["nlms"]))
+    rls: dict = field(default_factory=lambda: dict(RULE_OPTIONS["rls"]))
+    adam: dict = field(default_factory=lambda: dict(RULE_OPTIONS["adam"]))
     seed: int = 0
     logdir: str = "runs"
     train: str = "training"
@@ -243,16 +266,13 @@ class ExperimentConfig:
         _number("payload_mass", self.payload_mass, strict=False, high=MAX_PAYLOAD)
         _choice("model", self.model, _MODELS)
         _integer("mlp_hidden", self.mlp_hidden, low=1, high=1_000_000)
-        for name in ("mlp_tau", "rule_tau", "nlms_mu", "rls_delta", "adam_lr"):
-            _number(name, getattr(self, name))
+        _number("mlp_tau", self.mlp_tau)
+        self._check_rule_options()
         _choice("rule", self.rule, CONFIG_RULES)
         if self.rule in ("nlms", "rls", "normalized") and self.model != "basis":
             raise InvalidConfigError(
                 f"rule {self.rule!r} needs the basis model (linear in its weights), got model={self.model!r}"
             )
-        _number("nlms_eps", self.nlms_eps, strict=False)
-        _number("rls_forgetting", self.rls_forgetting, high=1.0)
-        _boolean("rls_regularized", self.rls_regularized)
         _integer("seed", self.seed, low=0, high=2**63 - 1)
         _choice("train", self.train, TRAJECTORIES)
         _choice("test", self.test, TRAJECTORIES, allow_none=True)
@@ -273,6 +293,24 @@ class ExperimentConfig:
         _integer("feedback_delay", self.feedback_delay, low=0, high=10_000)
         _choice("velocity", self.velocity, _VELOCITY_SOURCES)
         _boolean("figures", self.figures)
+
+    def _check_rule_options(self) -> None:
+        for rule, defaults in RULE_OPTIONS.items():
+            given = getattr(self, rule)
+            if not isinstance(given, dict):
+                raise InvalidConfigError(f"{rule} must be a mapping of {sorted(defaults)}, got {given!r}")
+            unknown = sorted(str(k) for k in set(given) - set(defaults))
+            if unknown:
+                raise InvalidConfigError(f"{rule} has no option(s) {unknown}; its options are {sorted(defaults)}")
+            options = {**defaults, **given}
+            setattr(self, rule, options)
+        _number("normalized.tau", self.normalized["tau"])
+        _number("nlms.mu", self.nlms["mu"])
+        _number("nlms.eps", self.nlms["eps"], strict=False)
+        _number("rls.forgetting", self.rls["forgetting"], high=1.0)
+        _number("rls.delta", self.rls["delta"])
+        _boolean("rls.regularized", self.rls["regularized"])
+        _number("adam.lr", self.adam["lr"])
 
     def _check_robot(self) -> None:
         from felnn.plant import ROBOTS
@@ -335,6 +373,7 @@ class ExperimentConfig:
         """Build from a dict; an unknown key is an error naming it."""
         if not isinstance(values, dict):
             raise InvalidConfigError(f"a config is a dict of fields, got {type(values).__name__}")
+        values = _grouped(values)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(str(k) for k in set(values) - known)
         if unknown:
@@ -346,8 +385,13 @@ class ExperimentConfig:
         """Parse ``text`` (as given to ``--set key=text``) against the type of field ``key``.
 
         Booleans take true/false (also yes/no, on/off, 1/0); optional fields take
-        none/null; ``tau`` takes a number, ``table2`` or a JSON list of lists.
+        none/null; ``tau`` takes a number, ``table2`` or a JSON list of lists. A rule's
+        option is ``rule.option`` (``rls.forgetting``), parsed by its default's type.
         """
+        if key in LEGACY_OPTION_NAMES:
+            key = _legacy_warning(key)
+        if "." in key:
+            return _parse_option(key, text)
         hints = typing.get_type_hints(cls)
         if key not in hints:
             raise InvalidConfigError(f"unknown config key {key!r}; known keys are {sorted(hints)}")
@@ -356,11 +400,7 @@ class ExperimentConfig:
         if type(None) in kinds and raw.lower() in ("none", "null"):
             return None
         if bool in kinds:
-            words = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False}
-            words["0"] = False
-            if raw.lower() not in words:
-                raise InvalidConfigError(f"{key} must be true or false, got {text!r}")
-            return words[raw.lower()]
+            return _parse_bool(key, text)
         if list in kinds and raw.startswith("["):
             try:
                 return json.loads(raw)
@@ -373,7 +413,7 @@ class ExperimentConfig:
                 raise InvalidConfigError(f"{key} must be an integer, got {text!r}")
             return int(raw)
         if float in kinds:
-            if re.fullmatch(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(inf|nan)", raw, re.IGNORECASE):
+            if _FLOAT.fullmatch(raw):
                 return float(raw)
             if str not in kinds:
                 raise InvalidConfigError(f"{key} must be a number, got {text!r}")
@@ -382,15 +422,35 @@ class ExperimentConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def hparams(self) -> dict[str, float | str | bool]:
+        """The fields that define the run (:meth:`identity`), flattened to one scalar type
+        each, for TensorBoard's HParams tab: options as ``rls.forgetting``, ``tau`` and
+        ``payload_at`` as text (they are numbers in some runs and words in others), lists
+        as JSON text."""
+        out = {}
+        for key, value in self.identity().items():
+            if isinstance(value, dict):
+                out.update({f"{key}.{k}": v for k, v in value.items()})
+            elif key in ("tau", "payload_at", "kp", "kd", "test") or isinstance(value, (list, tuple)):
+                out[key] = json.dumps(value) if not isinstance(value, str) else value
+            else:
+                out[key] = value
+        return out
+
     def identity(self) -> dict:
         """The fields that define the run's numbers (all but :data:`IDENTITY_EXCLUDED`)."""
         return {k: v for k, v in self.to_dict().items() if k not in IDENTITY_EXCLUDED}
 
     def differences(self, other: dict) -> dict[str, tuple]:
         """Fields of :meth:`identity` whose value in ``other`` (a saved config) differs:
-        name -> (other's value, this value)."""
+        name -> (other's value, this value). A saved config with the flat option names
+        is compared by what they mean."""
         mine = self.identity()
-        other = {k: v for k, v in dict(other).items() if k not in IDENTITY_EXCLUDED}
+        other = _grouped(dict(other), warn=False)
+        for rule, defaults in RULE_OPTIONS.items():
+            if isinstance(other.get(rule, {}), dict):
+                other[rule] = {**defaults, **other.get(rule, {})}
+        other = {k: v for k, v in other.items() if k not in IDENTITY_EXCLUDED}
         return {k: (other.get(k), mine.get(k)) for k in sorted(set(mine) | set(other)) if other.get(k) != mine.get(k)}
 
     @property
@@ -413,3 +473,59 @@ class ExperimentConfig:
                 f"tau has {[len(r) for r in rows]} entries per joint, the model has {list(model.sizes)}"
             )
         return [torch.tensor([float(t) for t in r], dtype=torch.float64) for r in rows]
+
+
+def _legacy_warning(key: str) -> str:
+    rule, option = LEGACY_OPTION_NAMES[key]
+    warnings.warn(f"config key {key!r} is now {rule}.{option} (a mapping per rule); {key!r} still works",
+                  DeprecationWarning, stacklevel=4)  # fmt: skip
+    return f"{rule}.{option}"
+
+
+def _grouped(values: dict, warn: bool = True) -> dict:
+    """``values`` with the flat option names (:data:`LEGACY_OPTION_NAMES`) and dotted ones
+    (``rls.forgetting``) moved into their rule's mapping."""
+    out = {k: v for k, v in values.items() if k not in LEGACY_OPTION_NAMES and "." not in str(k)}
+    for key, value in values.items():
+        if key in LEGACY_OPTION_NAMES:
+            dotted = _legacy_warning(key) if warn else ".".join(LEGACY_OPTION_NAMES[key])
+        elif "." in str(key):
+            dotted = key
+        else:
+            continue
+        rule, _, option = dotted.partition(".")
+        if rule not in RULE_OPTIONS:
+            raise InvalidConfigError(f"unknown config key {key!r}: {rule!r} is not a rule with options "
+                                     f"({sorted(RULE_OPTIONS)})")  # fmt: skip
+        base = out.get(rule, {})
+        if not isinstance(base, dict):
+            raise InvalidConfigError(f"{rule} must be a mapping of {sorted(RULE_OPTIONS[rule])}, got {base!r}")
+        out[rule] = {**base, option: value}
+    return out
+
+
+def _parse_option(key: str, text: str):
+    """``--set rule.option=text``: parsed by the type of the option's default."""
+    rule, _, option = key.partition(".")
+    if rule not in RULE_OPTIONS:
+        raise InvalidConfigError(f"unknown config key {key!r}: {rule!r} is not a rule with options "
+                                 f"({sorted(RULE_OPTIONS)})")  # fmt: skip
+    if option not in RULE_OPTIONS[rule]:
+        raise InvalidConfigError(f"{rule} has no option {option!r}; its options are {sorted(RULE_OPTIONS[rule])}")
+    if isinstance(RULE_OPTIONS[rule][option], bool):
+        return _parse_bool(key, text)
+    if _FLOAT.fullmatch(text.strip()):
+        return float(text.strip())
+    raise InvalidConfigError(f"{key} must be a number, got {text!r}")
+
+
+_FLOAT = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(inf|nan)", re.IGNORECASE)
+_BOOL_WORDS = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False, "0": False}
+
+
+def _parse_bool(key: str, text: str) -> bool:
+    """true/false, yes/no, on/off or 1/0, in any case."""
+    word = text.strip().lower()
+    if word not in _BOOL_WORDS:
+        raise InvalidConfigError(f"{key} must be true or false, got {text!r}")
+    return _BOOL_WORDS[word]

@@ -43,22 +43,18 @@ _TRAJECTORIES = {"training": training_pattern, "test": test_pattern, "exciting":
 
 
 def make_learning_rule(config: ExperimentConfig, model, train: Trajectory) -> torch.optim.Optimizer:
-    """The optimizer that ``config.rule`` names, for ``model`` trained on ``train``.
-
-    The normalizing scales come from the desired training trajectory only.
-    """
-    dt = config.control_dt
+    """The optimizer that ``config.rule`` names, with that rule's options, for ``model``
+    trained on ``train``. The normalizing scales come from the desired training
+    trajectory only."""
     if config.rule == "adam":
-        return torch.optim.Adam(model.parameters(), lr=config.adam_lr)
+        return torch.optim.Adam(model.parameters(), **config.adam)
     if config.rule == "paper":
-        return make_optimizer("paper", model.parameters(), tau=config.tau_for(model), dt=dt)
+        return make_optimizer("paper", model.parameters(), tau=config.tau_for(model), dt=config.control_dt)
     scales = list(model.subsystem_scales(train.q, train.qd, train.qdd))
-    kwargs = {
-        "normalized": {"tau": config.rule_tau},
-        "nlms": {"mu": config.nlms_mu, "eps": config.nlms_eps},
-        "rls": {"forgetting": config.rls_forgetting, "delta": config.rls_delta, "regularized": config.rls_regularized},
-    }[config.rule]
-    return make_optimizer(config.rule, model.parameters(), dt=dt, scales=scales, **kwargs)
+    options = dict(getattr(config, config.rule))
+    if config.rule == "normalized":
+        options["dt"] = config.control_dt
+    return make_optimizer(config.rule, model.parameters(), scales=scales, **options)
 
 
 def _seed(seed: int) -> None:

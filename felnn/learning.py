@@ -16,7 +16,7 @@ from torch import nn
 
 from felnn.control import FELController, PDController
 from felnn.models import BasisInverseDynamics
-from felnn.optim import FELOptimizer, fel_backward
+from felnn.optim import FeedbackErrorRule, fel_backward
 from felnn.trajectory import Trajectory
 
 __all__ = ["History", "run"]
@@ -203,7 +203,7 @@ def run(
             state, and reset the controller; False continues from the current state.
         events: Global repetition -> ``fn(plant)`` run before that repetition, e.g.
             attaching a payload.
-        fast: Use the exact fast path for a basis model with an :class:`FELOptimizer`.
+        fast: Use the exact fast path for a basis model with a rule of the FEL family.
         progress: Optional callable ``progress(n)`` called once per repetition.
 
     Returns:
@@ -241,7 +241,9 @@ def run(
 
     learning = optimizer is not None and model is not None
     use_fast = (
-        fast and isinstance(model, BasisInverseDynamics) and (optimizer is None or isinstance(optimizer, FELOptimizer))
+        fast
+        and isinstance(model, BasisInverseDynamics)
+        and (optimizer is None or isinstance(optimizer, FeedbackErrorRule))
     )
     if learning and getattr(optimizer, "needs_features", False) and not use_fast:
         raise ValueError(

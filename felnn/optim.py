@@ -29,7 +29,11 @@ feedback voltage stays the only teacher:
 The weights always stay in physical units (volts per unit of the subsystem output),
 so they compare directly with the plant's true coefficients. NLMS and RLS need the
 regressor f, not only the gradient: pass ``step(features=...)``, or use
-:meth:`FELOptimizer.basis_updater`, the exact fast path that :func:`felnn.run` takes.
+:meth:`FeedbackErrorRule.basis_updater`, the exact fast path that :func:`felnn.run` takes.
+
+As in ``torch/optim/sgd.py``, each rule's arithmetic is one functional kernel
+(:func:`fel`, :func:`nlms`, :func:`rls`) that both ``step`` and the fast path call, so
+the two give the same bits.
 """
 
 from __future__ import annotations
@@ -40,7 +44,18 @@ from collections.abc import Callable, Iterable, Sequence
 import torch
 from torch.optim import Optimizer
 
-__all__ = ["RULES", "FELOptimizer", "NLMSOptimizer", "RLSOptimizer", "fel_backward", "make_optimizer"]
+__all__ = [
+    "RULES",
+    "FELOptimizer",
+    "FeedbackErrorRule",
+    "NLMSOptimizer",
+    "RLSOptimizer",
+    "fel",
+    "fel_backward",
+    "make_optimizer",
+    "nlms",
+    "rls",
+]
 
 
 def fel_backward(v_i: torch.Tensor, v_fb: torch.Tensor) -> None:
@@ -87,55 +102,82 @@ def _as_tensors(values, name: str = "tau"):
         ) from None
 
 
-class FELOptimizer(Optimizer):
-    """Feedback-error learning: w <- w - (dt / tau) * grad / s^2, with grad = -f V_f.
+# ------------------------------------------------------------------ kernels
+def fel(param: torch.Tensor, grad: torch.Tensor, *, alpha: float | None, tau: torch.Tensor | None,
+        scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+    """Eq. 2 in place: ``param -= (dt / tau) grad / s^2``.
 
     Args:
-        params: Parameters or parameter groups.
-        tau: Time constant (s). A float, or one tensor per parameter (same shape as the
-            parameter, or a single number), as in Table 2.
-        dt: Control period (s), the Euler step of Eq. 2.
-        scales: Optional subsystem sizes s, one positive tensor per parameter (the
-            ``"normalized"`` rule); None is the paper's rule. With all s = 1 the step is
-            exactly the plain one.
+        param: The weights (updated in place).
+        grad: -f V_f, shaped like ``param``.
+        alpha: -dt / tau for one float tau; None when ``tau`` is given.
+        tau: Per-weight time constants (s), shaped like ``param``; then the step is
+            ``-dt`` times ``grad / tau``, with ``alpha`` then -dt.
+        scale_sq: s^2 per weight for the normalized rule, or None.
+    """
+    if scale_sq is not None:
+        grad = grad.div(scale_sq)
+    if tau is None:
+        param.add_(grad, alpha=alpha)
+    else:
+        param.addcdiv_(grad, tau, value=alpha)
 
-    Per-parameter state: ``state[p]["tau"]`` (the time constant as a tensor, when a
-    group's tau is a sequence) and ``state[p]["scale_sq"]`` (s^2, when scaled).
+
+def nlms(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, *, mu: float, eps: float,
+         scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+    """Normalized LMS in place: ``param -= mu (grad / s^2) / (eps + ||f / s||^2)``."""
+    energy = (feature.dot(feature) if scale_sq is None else feature.dot(feature / scale_sq)).item()
+    if eps + energy == 0.0:
+        return  # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0
+    if scale_sq is not None:
+        grad = grad.div(scale_sq)
+    param.add_(grad, alpha=-mu / (eps + energy))
+
+
+def rls(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, information: torch.Tensor, *,
+        forgetting: float, delta: float, regularized: bool, scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+    """One RLS step in place, in information form (see :class:`RLSOptimizer`): updates
+    ``information`` (R, (m, m)) and then ``param``."""
+    if scale_sq is None:
+        z, g = feature, grad
+    else:
+        s = scale_sq.sqrt()
+        z, g = feature / s, grad / s
+    information.mul_(forgetting).addr_(z, z)
+    if regularized and forgetting < 1.0:
+        information.diagonal().add_((1.0 - forgetting) / delta)
+    du = torch.linalg.solve(information, g)
+    if scale_sq is not None:
+        du = du.div_(s)
+    param.sub_(du)
+
+
+# ------------------------------------------------------------------ the family
+class FeedbackErrorRule(Optimizer):
+    """What every rule of the family shares: driven by the gradient g = -f V_f, an
+    optional ``scales`` per parameter (the subsystems' RMS sizes), ``step(features=)``
+    for the rules that need the regressor, and :meth:`basis_updater`, the fast path.
+
+    A subclass names its :attr:`rule`, validates its own hyperparameters in
+    ``_check_group`` and applies its kernel in ``_kernel(p, grad, f, group, i)``.
     """
 
     #: Name in :data:`RULES`.
-    rule = "paper"
+    rule = ""
     #: Whether ``step`` needs the regressor ``features``.
     needs_features = False
 
-    def __init__(self, params: Iterable, tau=1000.0, dt: float = 0.01, scales=None) -> None:
-        _positive("control period dt", dt)
-        super().__init__(params, {"tau": _as_tensors(tau), "dt": float(dt), "scales": _as_tensors(scales, "scales")})
-
     def add_param_group(self, param_group: dict) -> None:
-        for key in ("tau", "scales"):
-            if key in param_group:
-                param_group[key] = _as_tensors(param_group[key], key)
+        if "scales" in param_group:
+            param_group["scales"] = _as_tensors(param_group["scales"], "scales")
         super().add_param_group(param_group)
         self._check_group(self.param_groups[-1])
 
     def _check_group(self, group: dict) -> None:
-        _positive("control period dt", group["dt"])
-        _check_per_param("time constant tau", group["tau"], group["params"])
         if group["scales"] is not None:
             if isinstance(group["scales"], (int, float)):
                 raise ValueError("scales must be one tensor per parameter")
             _check_per_param("scales", group["scales"], group["params"])
-
-    def learning_rates(self) -> list:
-        """dt / tau per parameter, as floats or tensors (before any scaling)."""
-        out = []
-        for group in self.param_groups:
-            tau = group["tau"]
-            for i, p in enumerate(group["params"]):
-                t = tau if isinstance(tau, (int, float)) else torch.as_tensor(tau[i], dtype=p.dtype)
-                out.append(group["dt"] / t)
-        return out
 
     @torch.no_grad()
     def step(self, closure=None, *, features: Sequence[torch.Tensor] | None = None):
@@ -153,19 +195,21 @@ class FELOptimizer(Optimizer):
         todo = [
             (p, group, i) for group in self.param_groups for i, p in enumerate(group["params"]) if p.grad is not None
         ]
-        if self.needs_features:
-            if features is None or len(features) != len(todo):
-                got = None if features is None else len(features)
-                raise ValueError(
-                    f"{type(self).__name__}.step needs features=: one regressor per parameter with a gradient "
-                    f"({len(todo)}), got {got}"
-                )
+        if self.needs_features and (features is None or len(features) != len(todo)):
+            got = None if features is None else len(features)
+            raise ValueError(
+                f"{type(self).__name__}.step needs features=: one regressor per parameter with a gradient "
+                f"({len(todo)}), got {got}"
+            )
         for n, (p, group, i) in enumerate(todo):
             f = features[n] if self.needs_features else None
             if f is not None and f.shape != p.shape:
                 raise ValueError(f"features[{n}] has shape {tuple(f.shape)}, parameter has {tuple(p.shape)}")
-            self._update(p, p.grad, f, group, i)
+            self._kernel(p, p.grad, f, group, i)
         return loss
+
+    def _kernel(self, p: torch.Tensor, grad: torch.Tensor, f, group: dict, i: int) -> None:
+        raise NotImplementedError
 
     def _per_param(self, key: str, p: torch.Tensor, values, transform=None) -> torch.Tensor:
         """``state[p][key]``: one of a group's per-parameter values, as a tensor shaped
@@ -177,21 +221,18 @@ class FELOptimizer(Optimizer):
             state[key] = t = transform(t) if transform is not None else t
         return t
 
-    def _tau_tensor(self, p, group, i) -> torch.Tensor:
-        return self._per_param("tau", p, group["tau"][i])
-
     def _scale_sq(self, p, group, i) -> torch.Tensor | None:
         return None if group["scales"] is None else self._per_param("scale_sq", p, group["scales"][i], torch.square)
 
-    def _update(self, p: torch.Tensor, grad: torch.Tensor, f, group: dict, i: int) -> None:
-        tau, dt = group["tau"], group["dt"]
-        s2 = self._scale_sq(p, group, i)
-        if s2 is not None:
-            grad = grad.div(s2)
-        if isinstance(tau, (int, float)):
-            p.add_(grad, alpha=-dt / tau)
-        else:
-            p.addcdiv_(grad, self._tau_tensor(p, group, i), value=-dt)
+    def _bound_kernel(self, w: torch.Tensor, group: dict, i: int) -> Callable[[torch.Tensor, float], None]:
+        """``update(f, v_fb)`` for one weight vector: the kernel with its arguments
+        looked up once. The default goes through :meth:`_kernel`."""
+        kernel = self._kernel
+
+        def update(f: torch.Tensor, v: float) -> None:
+            kernel(w, f * (-v), f, group, i)
+
+        return update
 
     def basis_updater(
         self, weights: Sequence[torch.Tensor]
@@ -201,8 +242,8 @@ class FELOptimizer(Optimizer):
         Returns ``update(features, v_fb)`` which applies, for each weight vector w_j,
         exactly the step that ``step(features=features)`` takes after
         :meth:`BasisInverseDynamics.fel_gradients_` (the same grad f_j * (-V_fj) and the
-        same in-place kernels, hence bitwise the same numbers), without autograd,
-        ``.grad`` bookkeeping or the Optimizer's per-call hooks.
+        same kernel, hence bitwise the same numbers), without autograd, ``.grad``
+        bookkeeping or the Optimizer's per-call hooks.
 
         Args:
             weights: The model's weight vectors, all of them in this optimizer.
@@ -211,42 +252,79 @@ class FELOptimizer(Optimizer):
         for w in weights:
             if id(w) not in where:
                 raise ValueError("every weight vector must belong to this optimizer")
-        if type(self)._update is not FELOptimizer._update or any(
-            where[id(w)][0]["scales"] is not None for w in weights
-        ):
-            # Keyed by the parameter itself, so that the state lands in state_dict().
-            plan = [(w, *where[id(w)]) for w in weights]
-            no_grad = torch.no_grad
+        updates = [self._bound_kernel(w, *where[id(w)]) for w in weights]
 
-            def update(features: Sequence[torch.Tensor], v_fb: Sequence[float]) -> None:
-                with no_grad():
-                    for (w, group, i), f, v in zip(plan, features, v_fb, strict=True):
-                        self._update(w, f * (-v), f, group, i)
+        def update(features: Sequence[torch.Tensor], v_fb: Sequence[float]) -> None:
+            with torch.no_grad():
+                for up, f, v in zip(updates, features, v_fb, strict=True):
+                    up(f, v)
+
+        return update
+
+
+class FELOptimizer(FeedbackErrorRule):
+    """Feedback-error learning: w <- w - (dt / tau) * grad / s^2, with grad = -f V_f.
+
+    Args:
+        params: Parameters or parameter groups.
+        tau: Time constant (s). A float, or one tensor per parameter (same shape as the
+            parameter, or a single number), as in Table 2.
+        dt: Control period (s), the Euler step of Eq. 2.
+        scales: Optional subsystem sizes s, one positive tensor per parameter (the
+            ``"normalized"`` rule); None is the paper's rule. With all s = 1 the step is
+            exactly the plain one.
+
+    Per-parameter state: ``state[p]["tau"]`` (the time constant as a tensor, when a
+    group's tau is a sequence) and ``state[p]["scale_sq"]`` (s^2, when scaled).
+    """
+
+    rule = "paper"
+
+    def __init__(self, params: Iterable, tau=1000.0, dt: float = 0.01, scales=None) -> None:
+        _positive("control period dt", dt)
+        super().__init__(params, {"tau": _as_tensors(tau), "dt": float(dt), "scales": _as_tensors(scales, "scales")})
+
+    def add_param_group(self, param_group: dict) -> None:
+        if "tau" in param_group:
+            param_group["tau"] = _as_tensors(param_group["tau"])
+        super().add_param_group(param_group)
+
+    def _check_group(self, group: dict) -> None:
+        _positive("control period dt", group["dt"])
+        _check_per_param("time constant tau", group["tau"], group["params"])
+        super()._check_group(group)
+
+    def _arguments(self, p, group, i) -> dict:
+        tau, dt = group["tau"], group["dt"]
+        scale_sq = self._scale_sq(p, group, i)
+        if isinstance(tau, (int, float)):
+            return {"alpha": -dt / tau, "tau": None, "scale_sq": scale_sq}
+        return {"alpha": -dt, "tau": self._per_param("tau", p, tau[i]), "scale_sq": scale_sq}
+
+    def _kernel(self, p, grad, f, group, i) -> None:
+        fel(p, grad, **self._arguments(p, group, i))
+
+    def _bound_kernel(self, w, group, i):
+        # State is keyed by the parameter itself (so it lands in state_dict()); the
+        # update goes to a detached view, which shares its storage.
+        args = self._arguments(w, group, i)
+        alpha, tau, scale_sq = args["alpha"], args["tau"], args["scale_sq"]
+        w = w.detach()
+        if tau is None and scale_sq is None:
+            # The paper's rule, the hot loop of every experiment: the kernel's branch
+            # taken once, here.
+            def update(f: torch.Tensor, v: float) -> None:
+                w.add_(f * (-v), alpha=alpha)
 
             return update
 
-        fast = []
-        for w in weights:
-            group, i = where[id(w)]
-            tau, dt = group["tau"], group["dt"]
-            target = w.detach()  # shares storage: updating it updates the parameter
-            if isinstance(tau, (int, float)):
-                fast.append((target, -dt / tau, None))
-            else:
-                fast.append((target, -dt, self._tau_tensor(w, group, i)))
+        def update_general(f: torch.Tensor, v: float) -> None:
+            fel(w, f * (-v), alpha=alpha, tau=tau, scale_sq=scale_sq)
 
-        def update_plain(features: Sequence[torch.Tensor], v_fb: Sequence[float]) -> None:
-            for (target, scale, tau_t), f, v in zip(fast, features, v_fb, strict=True):
-                grad = f * (-v)
-                if tau_t is None:
-                    target.add_(grad, alpha=scale)
-                else:
-                    target.addcdiv_(grad, tau_t, value=scale)
-
-        return update_plain
+        return update_general
 
 
-class NLMSOptimizer(FELOptimizer):
+class NLMSOptimizer(FeedbackErrorRule):
     """Normalized LMS driven by the feedback voltage, per weight vector (joint):
 
         w <- w + mu * (f / s^2) * V_f / (eps + ||f / s||^2)
@@ -259,36 +337,27 @@ class NLMSOptimizer(FELOptimizer):
         mu: Step size per control period, dimensionless; the error is corrected with a
             time constant of about dt / mu when the regressor is steady.
         eps: Regularizer of the normalization, in units of ||f / s||^2.
-        dt: Control period (s), kept for the family's interface.
         scales: Optional subsystem sizes, one positive tensor per parameter.
     """
 
     rule = "nlms"
     needs_features = True
 
-    def __init__(self, params: Iterable, mu: float = 0.02, eps: float = 1.0, dt: float = 0.01, scales=None):
-        _positive("control period dt", dt)
-        defaults = {"tau": 1.0, "dt": dt, "scales": _as_tensors(scales, "scales"), "mu": mu, "eps": eps}
-        Optimizer.__init__(self, params, defaults)
+    def __init__(self, params: Iterable, mu: float = 0.02, eps: float = 1.0, scales=None):
+        super().__init__(params, {"mu": mu, "eps": eps, "scales": _as_tensors(scales, "scales")})
 
     def _check_group(self, group: dict) -> None:
-        super()._check_group(group)
         _positive("step size mu", group["mu"])
         eps = group["eps"]
         if isinstance(eps, bool) or not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
             raise ValueError(f"Invalid regularizer eps: {eps!r} (must be non-negative)")
+        super()._check_group(group)
 
-    def _update(self, p, grad, f, group, i) -> None:
-        s2 = self._scale_sq(p, group, i)
-        energy = (f.dot(f) if s2 is None else f.dot(f / s2)).item()
-        if group["eps"] + energy == 0.0:
-            return  # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0
-        if s2 is not None:
-            grad = grad.div(s2)
-        p.add_(grad, alpha=-group["mu"] / (group["eps"] + energy))
+    def _kernel(self, p, grad, f, group, i) -> None:
+        nlms(p, grad, f, mu=group["mu"], eps=group["eps"], scale_sq=self._scale_sq(p, group, i))
 
 
-class RLSOptimizer(FELOptimizer):
+class RLSOptimizer(FeedbackErrorRule):
     """Recursive least squares with forgetting, driven by the feedback voltage.
 
     Per weight vector (joint), in the coordinates u = s * w of the scaled regressor
@@ -311,7 +380,6 @@ class RLSOptimizer(FELOptimizer):
         delta: Prior covariance P = delta * I of each scaled weight (V^2 per unit
             of u^2), at the start and as the limit without excitation.
         regularized: Forget towards the prior (default) or plainly.
-        dt: Control period (s), kept for the family's interface.
         scales: Optional subsystem sizes, one positive tensor per parameter.
 
     Per-parameter state: ``state[p]["R"]``, the information matrix, shape (m, m);
@@ -322,31 +390,22 @@ class RLSOptimizer(FELOptimizer):
     needs_features = True
 
     def __init__(
-        self,
-        params: Iterable,
-        forgetting: float = 0.9995,
-        delta: float = 0.03,
-        regularized: bool = True,
-        dt: float = 0.01,
-        scales=None,
+        self, params: Iterable, forgetting: float = 0.9995, delta: float = 0.03, regularized: bool = True, scales=None
     ):
-        _positive("control period dt", dt)
         if not isinstance(regularized, bool):
             raise ValueError(f"Invalid regularized: {regularized!r} (must be True or False)")
-        defaults = {
-            "tau": 1.0, "dt": dt, "scales": _as_tensors(scales, "scales"),
-            "forgetting": forgetting, "delta": delta, "regularized": regularized,
-        }  # fmt: skip
-        Optimizer.__init__(self, params, defaults)
+        defaults = {"forgetting": forgetting, "delta": delta, "regularized": regularized,
+                    "scales": _as_tensors(scales, "scales")}  # fmt: skip
+        super().__init__(params, defaults)
 
     def _check_group(self, group: dict) -> None:
-        super()._check_group(group)
         lam = group["forgetting"]
         if isinstance(lam, bool) or not (isinstance(lam, (int, float)) and 0 < lam <= 1):
             raise ValueError(f"Invalid forgetting factor: {lam!r} (must be in (0, 1])")
         _positive("prior covariance delta", group["delta"])
         if not isinstance(group["regularized"], bool):
             raise ValueError(f"Invalid regularized: {group['regularized']!r} (must be True or False)")
+        super()._check_group(group)
 
     def _information(self, p, group) -> torch.Tensor:
         state = self.state[p]
@@ -359,28 +418,15 @@ class RLSOptimizer(FELOptimizer):
         group = next(g for g in self.param_groups if any(q is p for q in g["params"]))
         return torch.linalg.inv(self._information(p, group))
 
-    def _update(self, p, grad, f, group, i) -> None:
+    def _kernel(self, p, grad, f, group, i) -> None:
         if p.ndim != 1:
             raise ValueError(f"RLSOptimizer works on weight vectors, got a parameter of shape {tuple(p.shape)}")
-        lam = group["forgetting"]
-        R = self._information(p, group)
-        s2 = self._scale_sq(p, group, i)
-        if s2 is None:
-            z, g = f, grad
-        else:
-            s = s2.sqrt()
-            z, g = f / s, grad / s
-        R.mul_(lam).addr_(z, z)
-        if group["regularized"] and lam < 1.0:
-            R.diagonal().add_((1.0 - lam) / group["delta"])
-        du = torch.linalg.solve(R, g)
-        if s2 is not None:
-            du = du.div_(s)
-        p.sub_(du)
+        rls(p, grad, f, self._information(p, group), forgetting=group["forgetting"], delta=group["delta"],
+            regularized=group["regularized"], scale_sq=self._scale_sq(p, group, i))  # fmt: skip
 
 
 #: Learning rules by name; ``"normalized"`` is :class:`FELOptimizer` with ``scales``.
-RULES: dict[str, type[FELOptimizer]] = {
+RULES: dict[str, type[FeedbackErrorRule]] = {
     "paper": FELOptimizer,
     "normalized": FELOptimizer,
     "nlms": NLMSOptimizer,
@@ -388,7 +434,7 @@ RULES: dict[str, type[FELOptimizer]] = {
 }
 
 
-def make_optimizer(rule: str, params: Iterable, **kwargs) -> FELOptimizer:
+def make_optimizer(rule: str, params: Iterable, **kwargs) -> FeedbackErrorRule:
     """Build a learning rule from :data:`RULES` by name.
 
     ``"normalized"`` requires ``scales`` (and takes one float ``tau``).

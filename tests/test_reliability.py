@@ -63,9 +63,10 @@ _CONFIG_CASES = [
     ("payload_at", 0.5), ("payload_at", -1), ("payload_at", 400),
     ("payload_mass", -0.1), ("payload_mass", 1e6), ("payload_mass", "heavy"),
     ("model", "cnn"), ("mlp_hidden", 0), ("mlp_hidden", 3.5), ("mlp_tau", 0.0),
-    ("rule", "sgd"), ("rule_tau", -1.0), ("nlms_mu", 0.0), ("nlms_eps", -1.0),
-    ("rls_forgetting", 0.0), ("rls_forgetting", 1.5), ("rls_delta", 0.0), ("rls_regularized", "no"),
-    ("adam_lr", 0), ("seed", 1.5), ("seed", -1), ("seed", True),
+    ("rule", "sgd"), ("normalized", {"tau": -1.0}, "-1.0"), ("nlms", {"mu": 0.0}, "nlms.mu"),
+    ("nlms", {"eps": -1.0}, "-1.0"), ("rls", {"forgetting": 0.0}, "rls.forgetting"), ("rls", {"forgetting": 1.5}, "1.5"),
+    ("rls", {"delta": 0.0}, "rls.delta"), ("rls", {"regularized": "no"}, "'no'"), ("rls", {"forget": 0.9}, "'forget'"),
+    ("rls", 0.9, "0.9"), ("adam", {"lr": 0}, "adam.lr"), ("seed", 1.5), ("seed", -1), ("seed", True),
     ("logdir", ""), ("train", "circle"), ("test", "circle"), ("checkpoint_every", 0), ("checkpoint_every", 2.0),
     ("physics_dt", 0.0), ("physics_dt", "0.001"), ("control_dt", -0.01), ("control_dt", 0.0015),
     ("feedback_delay", -1), ("feedback_delay", 1.5), ("velocity", "fast"), ("velocity", True),
@@ -192,7 +193,9 @@ _API_CASES = [
 ]  # fmt: skip
 
 
-BAD_INPUT = [(f"config {k}={v!r}", _config(**{k: v}), repr(v)) for k, v in _CONFIG_CASES] + _API_CASES
+BAD_INPUT = [
+    (f"config {c[0]}={c[1]!r}", _config(**{c[0]: c[1]}), c[2] if len(c) > 2 else repr(c[1])) for c in _CONFIG_CASES
+] + _API_CASES
 
 
 @pytest.mark.parametrize("case, call, needle", BAD_INPUT, ids=[c[0] for c in BAD_INPUT])
@@ -256,7 +259,9 @@ _CLI_CASES = [
     (["--set", "name="], 2, "''"),
     (["--repetitions", "0"], 2, "0"),
     (["--set", "seed=1.5"], 2, "'1.5'"),
-    (["--set", "rls_regularized=maybe"], 2, "'maybe'"),
+    (["--set", "rls.regularized=maybe"], 2, "'maybe'"),
+    (["--set", "rls.forget=0.9"], 2, "'forget'"),
+    (["--set", "sgd.lr=0.9"], 2, "'sgd'"),
     (["--set", "tau=[[1, 2]]"], 2, "[2]"),
     (["--set", "control_dt=0.0015"], 2, "0.0015"),
     (["--set", "payload_mass=-1"], 2, "-1.0"),
@@ -288,7 +293,8 @@ def test_cli_debug_shows_the_traceback(tmp_path):
 
 def test_set_values_are_parsed_by_the_field_type():
     assert ExperimentConfig.parse_value("velocity", "true") == "true"
-    assert ExperimentConfig.parse_value("rls_regularized", "false") is False
+    assert ExperimentConfig.parse_value("rls.regularized", "false") is False
+    assert ExperimentConfig.parse_value("rls.forgetting", "0.999") == 0.999
     assert ExperimentConfig.parse_value("payload_at", "none") is None
     assert ExperimentConfig.parse_value("payload_at", "150") == 150
     assert ExperimentConfig.parse_value("tau", "table2") == "table2"
@@ -665,7 +671,7 @@ def test_a_damaged_urdf_in_the_cache_is_rewritten_not_loaded(tmp_path, monkeypat
 # ---------------------------------------------------------------------- divergence
 def test_the_run_that_crashed_with_index_error_writes_consistent_results(tmp_path, capsys):
     """A fast normalized rule that diverges used to crash writing its results."""
-    args = ["run", "exp2", "--rule", "normalized", "--set", "rule_tau=0.01", "--repetitions", "5", "--logdir",
+    args = ["run", "exp2", "--rule", "normalized", "--set", "normalized.tau=0.01", "--repetitions", "5", "--logdir",
             str(tmp_path), "--quiet"]  # fmt: skip
     assert cli_main(args) == 1
     held, note = fi._consistent_after_divergence(tmp_path / "exp2", 1, "first")
@@ -685,7 +691,7 @@ def test_forced_divergence_leaves_results_consistent_with_the_checkpoint(tmp_pat
 def test_weights_that_blow_up_leave_no_nan_on_disk(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    config = ExperimentConfig.preset("exp2", rule="nlms", nlms_mu=2.0, repetitions=20, logdir=str(tmp_path))
+    config = ExperimentConfig.preset("exp2", rule="nlms", nlms={"mu": 2.0}, repetitions=20, logdir=str(tmp_path))
     res = ex.run_experiment(config)
     assert res["stopped"] is not None
     held, note = fi._consistent_after_divergence(config.out_dir, 1, "weights")

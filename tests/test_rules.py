@@ -166,8 +166,8 @@ def test_rules_validate_their_hyperparameters():
         opt.step()
     with pytest.raises(ValueError, match="rule 'rls' needs the basis model"):
         ExperimentConfig(rule="rls", model="mlp")
-    with pytest.raises(ValueError, match="rls_forgetting must be in"):
-        ExperimentConfig(rule="rls", rls_forgetting=0.0)
+    with pytest.raises(ValueError, match=r"rls.forgetting must be in"):
+        ExperimentConfig(rule="rls", rls={"forgetting": 0.0})
 
 
 def test_rls_needs_a_linear_model_in_run(plant):
@@ -206,9 +206,9 @@ def test_fast_rules_beat_the_papers_rule_on_the_plant():
 @pytest.mark.parametrize(
     "rule, settings",
     [
-        ("normalized", {"rule_tau": 0.2}),
-        ("nlms", {"nlms_mu": 2.0}),
-        ("rls", {"rls_forgetting": 0.9, "rls_delta": 10.0}),
+        ("normalized", {"normalized": {"tau": 0.2}}),
+        ("nlms", {"nlms": {"mu": 2.0}}),
+        ("rls", {"rls": {"forgetting": 0.9, "delta": 10.0}}),
     ],
 )
 def test_unstable_settings_stop_cleanly_with_outputs_kept(tmp_path, rule, settings):
@@ -229,10 +229,12 @@ def test_cli_runs_each_rule_and_checkpoints_its_state(tmp_path, rule):
     from felnn.cli import main as cli_main
 
     args = ["run", "exp2", "--rule", rule, "--repetitions", "2", "--logdir", str(tmp_path), "--name", f"r_{rule}",
-            "--quiet", "--no-figures", "--set", "nlms_mu=0.02", "--train", "exciting"]  # fmt: skip
+            "--quiet", "--no-figures", "--set", "nlms.mu=0.02", "--train", "exciting"]  # fmt: skip
     assert cli_main(args) == 0
     res = json.loads((tmp_path / f"r_{rule}" / "results.json").read_text())
-    assert res["config"]["rule"] == rule and res["config"]["nlms_mu"] == 0.02 and res["config"]["train"] == "exciting"
+    assert (
+        res["config"]["rule"] == rule and res["config"]["nlms"]["mu"] == 0.02 and res["config"]["train"] == "exciting"
+    )
     ck = torch.load(tmp_path / f"r_{rule}" / "checkpoint.pt", weights_only=True)
     if rule == "rls":
         assert all(s["R"].shape == (n, n) for s, n in zip(ck["optimizer"]["state"].values(), (17, 16, 10)))
@@ -241,8 +243,26 @@ def test_cli_runs_each_rule_and_checkpoints_its_state(tmp_path, rule):
 def test_cli_rejects_a_bad_setting(capsys):
     from felnn.cli import main as cli_main
 
-    assert cli_main(["run", "exp2", "--set", "rls_forgetting=1.5", "--repetitions", "1"]) == 2
-    assert "rls_forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
+    assert cli_main(["run", "exp2", "--set", "rls.forgetting=1.5", "--repetitions", "1"]) == 2
+    assert "rls.forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_the_flat_option_names_still_work_with_a_warning(tmp_path, capsys):
+    from felnn.cli import main as cli_main
+
+    with pytest.warns(DeprecationWarning, match="'rls_forgetting' is now rls.forgetting"):
+        config = ExperimentConfig.from_dict({"rule": "rls", "rls_forgetting": 0.99, "nlms_mu": 0.1})
+    assert config.rls["forgetting"] == 0.99 and config.rls["delta"] == 0.03 and config.nlms["mu"] == 0.1
+    # A checkpoint written with the flat names is the same run as the grouped config.
+    saved = {k: v for k, v in config.to_dict().items() if k not in ("rls", "nlms")}
+    saved.update(rls_forgetting=0.99, rls_delta=0.03, rls_regularized=True, nlms_mu=0.1, nlms_eps=1.0)
+    assert config.differences(saved) == {}
+    assert config.differences({**saved, "rls_delta": 0.3}) == {
+        "rls": ({"forgetting": 0.99, "delta": 0.3, "regularized": True}, config.rls)
+    }
+    with pytest.warns(DeprecationWarning):
+        assert cli_main(["run", "exp2", "--set", "rls_forgetting=1.5", "--repetitions", "1"]) == 2
+    assert "rls.forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
 
 
 def test_regularization_is_what_keeps_low_forgetting_rls_stable():
@@ -253,7 +273,7 @@ def test_regularization_is_what_keeps_low_forgetting_rls_stable():
         pd_mse = felnn.run(plant, None, PDController(60, 1.2), tr, 1).mse[0, 1]
     out = {}
     for regularized in (True, False):
-        config = ExperimentConfig.preset("exp2", rule="rls", rls_forgetting=0.98, rls_regularized=regularized)
+        config = ExperimentConfig.preset("exp2", rule="rls", rls={"forgetting": 0.98, "regularized": regularized})
         model = BasisInverseDynamics()
         with PumaPlant() as plant:
             out[regularized] = felnn.run(plant, model, PDController(60, 1.2), tr, 3,

@@ -7,13 +7,55 @@ file, explicit gravity and time step, no file caching.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from functools import partial
-
-import pybullet
-from pybullet_utils import bullet_client
 
 from felnn.plant.urdf import write_urdf
 from felnn.storage import cache_dir
+
+
+def _flush_c_stdio() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to reach: nothing buffered we can flush
+        pass
+
+
+@contextlib.contextmanager
+def _quiet(*streams):
+    """Send what PyBullet's C code prints on these streams to the null device: its
+    "argv[0]=" lines on stdout at every connect and its build time on stderr at import,
+    which would otherwise mix with a run's own output (a table, JSON)."""
+    fds = []
+    for stream in streams:
+        try:
+            fds.append(stream.fileno())
+            stream.flush()
+        except (AttributeError, ValueError, OSError):  # no real descriptor (an embedding host)
+            pass
+    saved = [os.dup(fd) for fd in fds]
+    try:
+        with open(os.devnull, "w") as null:
+            for fd in fds:
+                os.dup2(null.fileno(), fd)
+            try:
+                yield
+            finally:
+                _flush_c_stdio()  # C's buffered output goes to the null device, not later to the terminal
+                for fd, old in zip(fds, saved, strict=True):
+                    os.dup2(old, fd)
+    finally:
+        for old in saved:
+            os.close(old)
+
+
+with _quiet(sys.__stdout__, sys.__stderr__):
+    import pybullet
+    from pybullet_utils import bullet_client
 
 __all__ = ["BulletSim"]
 
@@ -28,7 +70,8 @@ class BulletSim:
     """
 
     def __init__(self, urdf_text: str, dt: float, gravity: float) -> None:
-        self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        with _quiet(sys.__stdout__):
+            self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         c = self.client
         c.setPhysicsEngineParameter(
             fixedTimeStep=dt, numSubSteps=0, enableFileCaching=0, deterministicOverlappingPairs=1
