@@ -22,9 +22,10 @@ import torch
 from torch import nn
 
 from felnn.control import PDController
-from felnn.learning import History, _log, _start
+from felnn.learning import History, start_measurement
 from felnn.models import BasisInverseDynamics
 from felnn.optim import FeedbackErrorRule
+from felnn.tensorboard import log_repetition
 from felnn.trajectory import Trajectory
 
 __all__ = ["ComputedTorque", "direct_inverse_learning"]
@@ -91,7 +92,7 @@ def direct_inverse_learning(
     n_samples, n, dt = len(trajectory), trajectory.n_joints, trajectory.dt
     update = optimizer.basis_updater(list(model.weights))
     q_des, qd_des = trajectory.q.tolist(), trajectory.qd.tolist()
-    q = _start(plant, trajectory, feedback, reset)
+    q = start_measurement(plant, trajectory, feedback, reset)
     hist = History.for_joints(n)
     for r in range(repetitions):
         qs, vs = [q], []
@@ -113,9 +114,9 @@ def direct_inverse_learning(
         err = torch.tensor(q_des, dtype=torch.float64) - q_meas[:-1]
         mse = err.square().mean(0).tolist()
         ms_fb = v_app.square().mean(0).tolist()
-        hist._append(start_repetition + r, mse, [0.0] * n, ms_fb, ms_fb)
+        hist.append(start_repetition + r, mse, [0.0] * n, ms_fb, ms_fb)
         if writer is not None:
-            _log(writer, start_repetition + r, model, mse, [0.0] * n, ms_fb, ms_fb)
+            log_repetition(writer, start_repetition + r, model, mse, [0.0] * n, ms_fb, ms_fb)
         if not all(torch.isfinite(w).all() for w in model.weights):
             hist.stopped = f"non-finite weights after repetition {start_repetition + r}"
             break

@@ -22,7 +22,7 @@ import torch
 from felnn import storage
 from felnn.config import CONFIG_RULES, TABLE2_TAU, ConfigMismatchError, ExperimentConfig
 from felnn.control import FELController, PDController
-from felnn.learning import History, run
+from felnn.learning import History, RunCallback, run
 from felnn.models import BasisInverseDynamics, make_model
 from felnn.optim import make_optimizer
 from felnn.storage import CorruptFileError, RunLock
@@ -324,59 +324,69 @@ def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: boo
         plant.close()
 
 
+class _Checkpoints(RunCallback):
+    """Snapshot at every repetition boundary, written every ``checkpoint_every``
+    repetitions and at the end; a requested stop (the first Ctrl-C) ends the run at
+    the boundary, after the snapshot."""
+
+    def __init__(self, config, parts: tuple, fixed: dict, path: Path, writer, interrupts: _Interrupts, start: int,
+                 history: History) -> None:  # fmt: skip
+        self.config, self.parts, self.fixed, self.path = config, parts, fixed, path
+        self.writer, self.interrupts = writer, interrupts
+        self.snapshot = _snapshot(start, *parts, history, fixed)
+
+    def write(self, snapshot: dict) -> None:
+        self.interrupts.begin()
+        try:
+            storage.save_checkpoint(self.path, snapshot)
+            self.writer.flush()
+        finally:
+            self.interrupts.end()
+
+    def on_repetition_end(self, repetition: int, history: History) -> None:
+        done = repetition + 1
+        self.snapshot = _snapshot(done, *self.parts, history, self.fixed)
+        if done % self.config.checkpoint_every == 0 or done == self.config.repetitions:
+            self.write(self.snapshot)
+        if self.interrupts.requested:
+            raise KeyboardInterrupt
+
+
 def _train(config, plant, model, optimizer, pd, ctrl, train, history, start, fixed, writer, ckpt_path, progress,
            interrupts) -> History:  # fmt: skip
-    """The repetitions from ``start`` on, with checkpoints; returns the history of the
-    good repetitions (its ``stopped`` says why the run ended early, if it did)."""
-
-    def checkpoint(snapshot: dict) -> None:
-        interrupts.begin()
-        try:
-            storage.save_checkpoint(ckpt_path, snapshot)
-            writer.flush()
-        finally:
-            interrupts.end()
-
+    """The repetitions from ``start`` on, in one :func:`felnn.run`, with checkpoints;
+    returns the history of the good repetitions (its ``stopped`` says why the run ended
+    early, if it did)."""
+    saver = _Checkpoints(config, (model, optimizer, plant, ctrl), fixed, ckpt_path, writer, interrupts, start, history)
+    if start >= config.repetitions or history.stopped is not None:
+        return history
+    keep = {0, config.repetitions - 1}
+    events = {}
+    if config.payload_at is not None:
+        keep |= {config.payload_at - 1, config.payload_at}
+        events[config.payload_at] = lambda arm: arm.attach_payload(config.payload_mass)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=config.repetitions, initial=start, desc=config.name, unit="rep")
-    keep = {0, config.repetitions - 1}
-    if config.payload_at is not None:
-        keep |= {config.payload_at - 1, config.payload_at}
-    snapshot = _snapshot(start, model, optimizer, plant, ctrl, history, fixed)
-    rep = start
     try:
-        while rep < config.repetitions and history.stopped is None:
-            if interrupts.requested:
-                raise KeyboardInterrupt
-            if config.payload_at is not None and rep == config.payload_at:
-                plant.attach_payload(config.payload_mass)
-            chunk = run(
-                plant, model, pd, train, 1, optimizer, writer,
-                controller=ctrl, start_repetition=rep, reset=(rep == 0),
-                keep_traces=(0,) if rep in keep else (), progress=bar.update if bar else None,
-            )  # fmt: skip
-            if chunk.stopped is not None:
-                # Back to the last good state: the checkpoint, results.json and the
-                # weights in memory all describe the repetition before the divergence.
-                model.load_state_dict(snapshot["model"])
-                optimizer.load_state_dict(copy.deepcopy(snapshot["optimizer"]))
-                history.stopped = chunk.stopped
-                snapshot = {**snapshot, "history": history.state_dict()}
-                checkpoint(snapshot)
-                break
-            history.extend(chunk)
-            rep += 1
-            snapshot = _snapshot(rep, model, optimizer, plant, ctrl, history, fixed)
-            if rep % config.checkpoint_every == 0 or rep == config.repetitions:
-                checkpoint(snapshot)
+        if interrupts.requested:
+            raise KeyboardInterrupt
+        run(plant, model, pd, train, config.repetitions - start, optimizer, writer, controller=ctrl,
+            start_repetition=start, reset=(start == 0), keep_traces=sorted(r - start for r in keep if r >= start),
+            events=events, progress=bar.update if bar else None, callbacks=[saver], history=history)  # fmt: skip
+        if history.stopped is not None:
+            # Back to the last good state: the checkpoint, results.json and the
+            # weights in memory all describe the repetition before the divergence.
+            model.load_state_dict(saver.snapshot["model"])
+            optimizer.load_state_dict(copy.deepcopy(saver.snapshot["optimizer"]))
+            saver.write({**saver.snapshot, "history": history.state_dict()})
     except KeyboardInterrupt:
         # The snapshot is the end of the last finished repetition: a resume goes on
         # from exactly there.
-        checkpoint(snapshot)
-        raise RunInterrupted(ckpt_path, snapshot["next_repetition"]) from None
+        saver.write(saver.snapshot)
+        raise RunInterrupted(ckpt_path, saver.snapshot["next_repetition"]) from None
     finally:
         if bar:
             bar.close()

@@ -1,14 +1,18 @@
 """The learning loop: the plant repeats a desired trajectory while the model learns.
 
-``run`` is plant-agnostic: it drives anything with ``reset``, ``step`` (or the faster
-``step_list``), ``measure`` (to continue without a reset) and ``control_dt``. It uses only the desired trajectory, the measured
-angles and the feedback voltage.
+:func:`run` drives any :class:`felnn.interfaces.Plant` under any
+:class:`felnn.interfaces.FeedbackController` for all its repetitions. It uses only the
+desired trajectory, the measured angles and the feedback voltage. Whatever a caller
+does between repetitions (attach a payload, checkpoint, log, show progress) comes in as
+a :class:`RunCallback`; the source of the feedforward (the exact fast path of a basis
+model, a fixed model evaluated once, or an autograd model) is chosen once, before the
+loop.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -17,19 +21,23 @@ from torch import nn
 from felnn.control import FELController, PDController
 from felnn.models import BasisInverseDynamics
 from felnn.optim import FeedbackErrorRule, fel_backward
+from felnn.tensorboard import log_repetition, weight_tags
 from felnn.trajectory import Trajectory
 
-__all__ = ["History", "run"]
+__all__ = ["History", "RunCallback", "run"]
 
 #: A tracking error beyond this (rad) on any joint counts as divergence.
 DIVERGENCE_ERROR = 3.0
 
+_SERIES = ("mse", "ms_ff", "ms_fb", "ms_total")
+
 
 @dataclass
 class History:
-    """Per-repetition learning record.
+    """Per-repetition learning record of an n-joint arm.
 
     Attributes:
+        n_joints: Number of joints n.
         repetitions: Global repetition index of each row.
         mse: Mean square of q_d - q per joint (rad^2), shape (R, n).
         ms_ff: Mean square of V_i (V^2), shape (R, n).
@@ -42,40 +50,47 @@ class History:
         stopped: Why the run stopped early (divergence), or None.
     """
 
+    n_joints: int
     repetitions: list[int] = field(default_factory=list)
-    mse: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, dtype=torch.float64))
-    ms_ff: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, dtype=torch.float64))
-    ms_fb: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, dtype=torch.float64))
-    ms_total: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, dtype=torch.float64))
+    mse: torch.Tensor | None = None
+    ms_ff: torch.Tensor | None = None
+    ms_fb: torch.Tensor | None = None
+    ms_total: torch.Tensor | None = None
     weights: dict[int, list[torch.Tensor]] = field(default_factory=dict)
     traces: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
     stopped: str | None = None
 
+    def __post_init__(self) -> None:
+        if isinstance(self.n_joints, bool) or not (isinstance(self.n_joints, int) and self.n_joints > 0):
+            raise ValueError(f"n_joints must be a positive integer, got {self.n_joints!r}")
+        for name in _SERIES:
+            value = getattr(self, name)
+            if value is None:
+                setattr(self, name, torch.zeros(0, self.n_joints, dtype=torch.float64))
+            elif value.ndim != 2 or value.shape[1] != self.n_joints:
+                raise ValueError(f"{name} must have shape (R, {self.n_joints}), got {tuple(value.shape)}")
+
     @classmethod
     def for_joints(cls, n: int) -> History:
         """An empty history whose per-joint tensors have shape (0, n)."""
-        return cls(**{name: torch.zeros(0, n, dtype=torch.float64) for name in ("mse", "ms_ff", "ms_fb", "ms_total")})
+        return cls(n)
 
     def __len__(self) -> int:
         return len(self.repetitions)
 
-    def _append(self, rep: int, mse, ms_ff, ms_fb, ms_total) -> None:
+    def append(self, rep: int, mse, ms_ff, ms_fb, ms_total) -> None:
+        """Add the row of repetition ``rep``: four sequences of n mean squares."""
         self.repetitions.append(rep)
-        for name, row in (("mse", mse), ("ms_ff", ms_ff), ("ms_fb", ms_fb), ("ms_total", ms_total)):
-            old = getattr(self, name)
-            new = torch.tensor([row], dtype=torch.float64)
-            if old.shape[1] != new.shape[1]:
-                old = old.reshape(0, new.shape[1])
-            setattr(self, name, torch.cat([old, new]))
+        for name, row in zip(_SERIES, (mse, ms_ff, ms_fb, ms_total), strict=True):
+            setattr(self, name, torch.cat([getattr(self, name), torch.tensor([row], dtype=torch.float64)]))
 
     def extend(self, other: History) -> History:
-        """Append another history (a later chunk of the same run) in place."""
+        """Append another history (a later part of the same run) in place."""
+        if other.n_joints != self.n_joints:
+            raise ValueError(f"cannot extend a {self.n_joints}-joint history with a {other.n_joints}-joint one")
         self.repetitions += other.repetitions
-        for name in ("mse", "ms_ff", "ms_fb", "ms_total"):
-            mine, theirs = getattr(self, name), getattr(other, name)
-            if len(mine) == 0:
-                mine = mine.reshape(0, theirs.shape[1])
-            setattr(self, name, torch.cat([mine, theirs]))
+        for name in _SERIES:
+            setattr(self, name, torch.cat([getattr(self, name), getattr(other, name)]))
         self.weights.update(other.weights)
         self.traces.update(other.traces)
         self.stopped = other.stopped
@@ -85,10 +100,7 @@ class History:
         """Tensors and plain data only, for ``torch.save`` / ``torch.load(weights_only=True)``."""
         return {
             "repetitions": list(self.repetitions),
-            "mse": self.mse,
-            "ms_ff": self.ms_ff,
-            "ms_fb": self.ms_fb,
-            "ms_total": self.ms_total,
+            **{name: getattr(self, name) for name in _SERIES},
             "weights": {int(k): list(v) for k, v in self.weights.items()},
             "traces": {int(k): dict(v) for k, v in self.traces.items()},
             "stopped": self.stopped,
@@ -97,39 +109,61 @@ class History:
     @classmethod
     def from_state_dict(cls, state: dict) -> History:
         return cls(
+            n_joints=int(state["mse"].shape[1]),
             repetitions=list(state["repetitions"]),
-            mse=state["mse"],
-            ms_ff=state["ms_ff"],
-            ms_fb=state["ms_fb"],
-            ms_total=state["ms_total"],
+            **{name: state[name] for name in _SERIES},
             weights={int(k): list(v) for k, v in state["weights"].items()},
             traces={int(k): dict(v) for k, v in state["traces"].items()},
             stopped=state["stopped"],
         )
 
 
-def _log(writer, rep: int, model, mse, ms_ff, ms_fb, ms_total) -> None:
-    n = len(mse)
-    for j in range(n):
-        writer.add_scalar(f"tracking/mse_joint{j + 1}", mse[j], rep)
-        writer.add_scalar(f"voltage/ms_ff_joint{j + 1}", ms_ff[j], rep)
-        writer.add_scalar(f"voltage/ms_fb_joint{j + 1}", ms_fb[j], rep)
-        writer.add_scalar(f"voltage/ms_total_joint{j + 1}", ms_total[j], rep)
-    writer.add_scalar("voltage/ms_ff", sum(ms_ff) / n, rep)
-    writer.add_scalar("voltage/ms_fb", sum(ms_fb) / n, rep)
-    writer.add_scalar("voltage/ms_total", sum(ms_total) / n, rep)
-    if model is None:
-        return
-    if isinstance(model, BasisInverseDynamics):
-        for j, w in enumerate(model.weights):
-            for k, v in enumerate(w.tolist()):
-                writer.add_scalar(f"weights/joint{j + 1}/{k + 1}", v, rep)
-    else:
-        for name, p in model.named_parameters():
-            writer.add_scalar(f"weights/{name}/norm", p.detach().norm().item(), rep)
+class RunCallback:
+    """Hooks that :func:`run` calls between repetitions; override what you need.
+
+    A hook may raise to end the run (``KeyboardInterrupt`` for a requested stop): the
+    exception leaves :func:`run` with every finished repetition in the history.
+    """
+
+    def on_repetition_start(self, repetition: int, plant) -> None:
+        """Before repetition ``repetition`` (global index) begins."""
+
+    def on_repetition_end(self, repetition: int, history: History) -> None:
+        """After ``repetition`` finished and was recorded in ``history`` (the whole run's,
+        earlier parts included when ``run(history=...)`` continues one)."""
 
 
-def _start(plant, trajectory: Trajectory, controller, reset: bool) -> list[float]:
+class _Events(RunCallback):
+    """``events``: global repetition -> fn(plant), run before that repetition."""
+
+    def __init__(self, events: dict[int, Callable]) -> None:
+        self.events = events
+
+    def on_repetition_start(self, repetition: int, plant) -> None:
+        if repetition in self.events:
+            self.events[repetition](plant)
+
+
+class _Progress(RunCallback):
+    def __init__(self, progress: Callable[[int], object]) -> None:
+        self.progress = progress
+
+    def on_repetition_end(self, repetition: int, history: History) -> None:
+        self.progress(1)
+
+
+class _TensorBoard(RunCallback):
+    def __init__(self, writer, model) -> None:
+        self.writer, self.model = writer, model
+        basis = getattr(model, "basis", None)
+        self.tags = weight_tags(basis.names) if isinstance(model, BasisInverseDynamics) else None
+
+    def on_repetition_end(self, repetition: int, history: History) -> None:
+        row = [getattr(history, name)[-1].tolist() for name in _SERIES]
+        log_repetition(self.writer, repetition, self.model, *row, tags=self.tags)
+
+
+def start_measurement(plant, trajectory: Trajectory, controller, reset: bool) -> list[float]:
     """Measured angles at the start of a run: at the trajectory's start, at rest in its
     state with the controller reset, or (``reset=False``) wherever the arm is now."""
     if not reset:
@@ -139,8 +173,89 @@ def _start(plant, trajectory: Trajectory, controller, reset: bool) -> list[float
     return q
 
 
+# ------------------------------------------------------------------ feedforward sources
+class _NoFeedforward:
+    """Feedback alone: V_i = 0."""
+
+    def __init__(self, n: int) -> None:
+        self.zeros = [0.0] * n
+
+    def voltage(self, k: int, v_fb: list[float]) -> list[float]:
+        return self.zeros
+
+
+class _FastBasis:
+    """A basis model: its subsystem outputs along the trajectory computed once, V_i a
+    dot product per joint, and the rule's kernel applied directly (no autograd)."""
+
+    def __init__(self, model: BasisInverseDynamics, inputs, optimizer) -> None:
+        with torch.no_grad():
+            feats = model.features(*inputs)
+        self.rows = [tuple(f[k] for f in feats) for k in range(inputs[0].shape[0])]
+        self.weights = [w.detach() for w in model.weights]  # views: they see every update
+        self.update = optimizer.basis_updater(list(model.weights)) if optimizer is not None else None
+
+    def voltage(self, k: int, v_fb: list[float]) -> list[float]:
+        fk = self.rows[k]
+        v_ff = [torch.dot(f, w).item() for f, w in zip(fk, self.weights, strict=True)]
+        if self.update is not None:
+            self.update(fk, v_fb)
+        return v_ff
+
+
+class _FixedModel:
+    """A model that does not learn is a fixed function of the desired trajectory:
+    evaluated once, batched."""
+
+    def __init__(self, model: nn.Module, inputs) -> None:
+        with torch.no_grad():
+            self.v_ff = model(*inputs).to(torch.float64).tolist()
+
+    def voltage(self, k: int, v_fb: list[float]) -> list[float]:
+        return self.v_ff[k]
+
+
+class _AutogradModel:
+    """Any model and optimizer: V_f backpropagated as the output error each sample."""
+
+    def __init__(self, model: nn.Module, inputs, optimizer: torch.optim.Optimizer) -> None:
+        self.model, self.optimizer = model, optimizer
+        self.samples = [tuple(x[k] for x in inputs) for k in range(inputs[0].shape[0])]
+
+    def voltage(self, k: int, v_fb: list[float]) -> list[float]:
+        v_ff_t = self.model(*self.samples[k])
+        self.optimizer.zero_grad(set_to_none=True)
+        fel_backward(v_ff_t, torch.tensor(v_fb, dtype=v_ff_t.dtype))
+        self.optimizer.step()
+        return v_ff_t.detach().to(torch.float64).tolist()
+
+
+def _feedforward(model, optimizer, trajectory: Trajectory, n: int, fast: bool):
+    """The feedforward source for this run, chosen once."""
+    if model is None:
+        return _NoFeedforward(n)
+    learning = optimizer is not None
+    use_fast = (
+        fast and isinstance(model, BasisInverseDynamics) and (not learning or isinstance(optimizer, FeedbackErrorRule))
+    )
+    if learning and getattr(optimizer, "needs_features", False) and not use_fast:
+        raise ValueError(
+            f"{type(optimizer).__name__} needs the regressor of a linear-in-weights model "
+            f"(BasisInverseDynamics) and fast=True, got {type(model).__name__}"
+        )
+    # The model runs in its own precision: the desired trajectory (float64) is
+    # converted here, explicitly, once.
+    p0 = next(iter(model.parameters()), None)
+    inputs = [x.to(p0.dtype) if p0 is not None else x for x in (trajectory.q, trajectory.qd, trajectory.qdd)]
+    if use_fast:
+        return _FastBasis(model, inputs, optimizer if learning else None)
+    if not learning:
+        return _FixedModel(model, inputs)
+    return _AutogradModel(model, inputs, optimizer)
+
+
 def _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
-                         fast, progress) -> None:  # fmt: skip
+                         fast, progress, callbacks, history) -> None:  # fmt: skip
     if isinstance(repetitions, bool) or not (isinstance(repetitions, int) and repetitions > 0):
         raise ValueError(f"repetitions must be a positive integer, got {repetitions!r}")
     if model is not None and not isinstance(model, nn.Module):
@@ -162,6 +277,112 @@ def _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces,
             raise ValueError(f"events must map repetition numbers to callables fn(plant), got {rep!r}: {fn!r}")
     if progress is not None and not callable(progress):
         raise ValueError(f"progress must be a callable or None, got {progress!r}")
+    for cb in callbacks:
+        if not isinstance(cb, RunCallback):
+            raise TypeError(f"callbacks must be RunCallback instances, got {cb!r}")
+    if history is not None and not isinstance(history, History):
+        raise TypeError(f"history must be a felnn.History or None, got {history!r}")
+
+
+def _check_parts(plant, ctrl: FELController, trajectory: Trajectory, n: int, snapshot_every) -> None:
+    if trajectory.n_joints != n:
+        raise ValueError(f"trajectory has {trajectory.n_joints} joints, plant has {n}")
+    if abs(trajectory.dt - plant.control_dt) > 1e-12:
+        raise ValueError(f"trajectory dt={trajectory.dt} differs from plant control_dt={plant.control_dt}")
+    if not (isinstance(snapshot_every, int) and snapshot_every >= 1):
+        raise ValueError(f"snapshot_every must be an integer >= 1, got {snapshot_every!r}")
+    fb_dt = getattr(ctrl.feedback, "dt", None)
+    if fb_dt is not None and abs(fb_dt - plant.control_dt) > 1e-12 * plant.control_dt:
+        raise ValueError(
+            f"the feedback controller's dt={fb_dt!r} differs from the plant's control_dt={plant.control_dt!r}"
+        )
+    fb_joints = getattr(ctrl.feedback, "n_joints", n)
+    if fb_joints != n:
+        raise ValueError(f"the feedback controller has n_joints={fb_joints!r}, the plant has {n} joints")
+
+
+@dataclass
+class _Repetition:
+    """The sums and traces of one repetition, and why it stopped, if it did."""
+
+    sums: tuple[list[float], list[float], list[float], list[float]]
+    trace: dict | None
+    stopped: str | None = None
+
+
+class _Loop:
+    """The per-sample loop of one repetition, with everything it reads bound once."""
+
+    def __init__(self, plant, ctrl: FELController, source, trajectory: Trajectory, n: int) -> None:
+        self.plant, self.ctrl, self.source, self.n = plant, ctrl, source, n
+        self.q_des, self.qd_des = trajectory.q.tolist(), trajectory.qd.tolist()
+        step_list = getattr(plant, "step_list", None)
+        self.step = step_list if step_list is not None else (lambda v: plant.step(torch.tensor(v)).tolist())
+        # The measured joint velocity, for a feedback loop that uses it instead of the
+        # difference of the measured angles.
+        self.measure_velocity = plant.measure_velocity if ctrl.needs_velocity else None
+
+    def repetition(self, rep: int, q: list[float], qd_m, tracing: bool) -> tuple[_Repetition, list[float], object]:
+        n, ctrl, source, step, q_des, qd_des = self.n, self.ctrl, self.source, self.step, self.q_des, self.qd_des
+        n_samples = len(q_des)
+        se, sff, sfb, stot = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        trace = {"q": [], "v_ff": [], "v_fb": [], "v": []} if tracing else None
+        for k in range(n_samples):
+            qdk = q_des[k]
+            v_fb = ctrl.feedback_voltage(qdk, qd_des[k], q, qd_m)
+            v_ff = source.voltage(k, v_fb)
+            v = [a + b for a, b in zip(v_ff, v_fb, strict=True)]
+            for j in range(n):
+                e = qdk[j] - q[j]
+                se[j] += e * e
+                sff[j] += v_ff[j] * v_ff[j]
+                sfb[j] += v_fb[j] * v_fb[j]
+                stot[j] += v[j] * v[j]
+            if tracing:
+                for key, val in (("q", q), ("v_ff", v_ff), ("v_fb", v_fb), ("v", v)):
+                    trace[key].append(val)
+            if not all(math.isfinite(x) for x in v):
+                return (
+                    _Repetition((se, sff, sfb, stot), trace, f"non-finite voltage at repetition {rep}, step {k}: {v}"),
+                    q,
+                    qd_m,
+                )
+            q = step(v)
+            if self.measure_velocity is not None:
+                qd_m = self.measure_velocity().tolist()
+            if not all(
+                math.isfinite(a) and abs(a - b) < DIVERGENCE_ERROR
+                for a, b in zip(q, q_des[(k + 1) % n_samples], strict=True)
+            ):
+                return (
+                    _Repetition((se, sff, sfb, stot), trace, f"diverged at repetition {rep}, step {k}: q = {q}"),
+                    q,
+                    qd_m,
+                )
+        return _Repetition((se, sff, sfb, stot), trace), q, qd_m
+
+
+def _trace_tensors(trajectory: Trajectory, trace: dict) -> dict[str, torch.Tensor]:
+    return {
+        "t": trajectory.t.clone(),
+        "q_desired": trajectory.q.clone(),
+        **{key: torch.tensor(val, dtype=torch.float64) for key, val in trace.items()},
+    }
+
+
+def _mean_squares(rep: int, done: _Repetition, n_samples: int, params) -> tuple[tuple | None, str | None]:
+    """The repetition's row of mean squares, or why it may not be recorded."""
+    if done.stopped is not None:
+        return None, done.stopped
+    if params and not all(torch.isfinite(p).all() for p in params):
+        # Not recorded: the history ends with the last repetition whose weights are good.
+        return None, f"non-finite weights after repetition {rep}"
+    inv_n = 1.0 / n_samples
+    row = tuple([x * inv_n for x in part] for part in done.sums)
+    if not all(math.isfinite(x) for part in row for x in part):
+        # Finite voltages whose squares overflow (absurd gains): a divergence too.
+        return None, f"non-finite mean squares at repetition {rep}: {row}"
+    return row, None
 
 
 def run(
@@ -181,23 +402,28 @@ def run(
     events: dict[int, Callable] | None = None,
     fast: bool = True,
     progress=None,
+    callbacks: Sequence[RunCallback] = (),
+    history: History | None = None,
 ) -> History:
     """Repeat ``trajectory`` ``repetitions`` times back to back under V = V_i + V_f.
 
     Args:
-        plant: The arm, e.g. :class:`felnn.PumaPlant`.
+        plant: The arm (:class:`felnn.interfaces.Plant`), e.g. :class:`felnn.PumaPlant`.
         model: Inverse-dynamics model evaluated on the desired trajectory, or None.
-        feedback: Feedback controller giving V_f (V).
+        feedback: Feedback controller giving V_f (V)
+            (:class:`felnn.interfaces.FeedbackController`).
         trajectory: The desired movement, sampled at ``plant.control_dt``.
         repetitions: How many times to repeat it (> 0).
         optimizer: Learning rule fed with V_f as the output error; None: no learning
             (evaluation).
-        writer: Optional TensorBoard ``SummaryWriter``; scalars per repetition.
+        writer: Optional TensorBoard ``SummaryWriter``; scalars per repetition
+            (:mod:`felnn.tensorboard`).
         controller: Reuse a :class:`FELController` (its delay line and PD state); by
             default one is made from ``model`` and ``feedback``.
         keep_traces: Repetitions (relative to this call; negative counts from the end)
             whose full time traces are kept.
-        snapshot_every: Keep a weight snapshot every this many repetitions (and the last).
+        snapshot_every: Keep a weight snapshot every this many repetitions (and the
+            first and last).
         start_repetition: Global index of this call's first repetition (for resuming).
         reset: Put the plant at the trajectory's start, at rest in the trajectory's
             state, and reset the controller; False continues from the current state.
@@ -205,6 +431,10 @@ def run(
             attaching a payload.
         fast: Use the exact fast path for a basis model with a rule of the FEL family.
         progress: Optional callable ``progress(n)`` called once per repetition.
+        callbacks: :class:`RunCallback` hooks, called in order after ``events``,
+            ``writer`` and ``progress``.
+        history: Continue this history (rows are appended to it and it is returned);
+            by default a new one.
 
     Returns:
         A :class:`History`. If the arm diverges (a non-finite angle, or an error above
@@ -213,146 +443,31 @@ def run(
     """
     keep_traces = tuple(keep_traces)  # read twice below: an iterator must not be used up by the check
     _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
-                         fast, progress)  # fmt: skip
+                         fast, progress, callbacks, history)  # fmt: skip
     n = getattr(plant, "dof", trajectory.n_joints)
-    if trajectory.n_joints != n:
-        raise ValueError(f"trajectory has {trajectory.n_joints} joints, plant has {n}")
-    if abs(trajectory.dt - plant.control_dt) > 1e-12:
-        raise ValueError(f"trajectory dt={trajectory.dt} differs from plant control_dt={plant.control_dt}")
-    if not (isinstance(snapshot_every, int) and snapshot_every >= 1):
-        raise ValueError(f"snapshot_every must be an integer >= 1, got {snapshot_every!r}")
     ctrl = controller if controller is not None else FELController(model, feedback)
-    fb_dt = getattr(ctrl.feedback, "dt", None)
-    if fb_dt is not None and abs(fb_dt - plant.control_dt) > 1e-12 * plant.control_dt:
-        raise ValueError(
-            f"the feedback controller's dt={fb_dt!r} differs from the plant's control_dt={plant.control_dt!r}"
-        )
-    fb_joints = getattr(ctrl.feedback, "n_joints", n)
-    if fb_joints != n:
-        raise ValueError(f"the feedback controller has n_joints={fb_joints!r}, the plant has {n} joints")
-    # The measured joint velocity, for a feedback loop that uses it instead of the
-    # difference of the measured angles.
-    measure_velocity = plant.measure_velocity if ctrl.needs_velocity else None
-    events = events or {}
-    n_samples = len(trajectory)
-    keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
-    qd_list, vd_list = trajectory.q.tolist(), trajectory.qd.tolist()
-    step_list = getattr(plant, "step_list", None)
-
-    learning = optimizer is not None and model is not None
-    use_fast = (
-        fast
-        and isinstance(model, BasisInverseDynamics)
-        and (optimizer is None or isinstance(optimizer, FeedbackErrorRule))
-    )
-    if learning and getattr(optimizer, "needs_features", False) and not use_fast:
-        raise ValueError(
-            f"{type(optimizer).__name__} needs the regressor of a linear-in-weights model "
-            f"(BasisInverseDynamics) and fast=True, got {type(model).__name__}"
-        )
-    if model is not None:
-        # The model runs in its own precision: the desired trajectory (float64) is
-        # converted here, explicitly, once.
-        p0 = next(iter(model.parameters()), None)
-        inputs = [x.to(p0.dtype) if p0 is not None else x for x in (trajectory.q, trajectory.qd, trajectory.qdd)]
-        if use_fast:
-            with torch.no_grad():
-                feats = model.features(*inputs)
-            rows = [tuple(f[k] for f in feats) for k in range(n_samples)]
-            weights = [w.detach() for w in model.weights]
-            dot = torch.dot
-            update = optimizer.basis_updater(list(model.weights)) if learning else None
-        elif not learning:
-            # A fixed model is a fixed function of the desired trajectory: evaluate it
-            # once, batched.
-            with torch.no_grad():
-                v_ff_all = model(*inputs).to(torch.float64).tolist()
-        else:
-            samples = [tuple(x[k] for x in inputs) for k in range(n_samples)]
+    _check_parts(plant, ctrl, trajectory, n, snapshot_every)
+    hooks = [*([_Events(events)] if events else []), *([_TensorBoard(writer, model)] if writer is not None else []),
+             *([_Progress(progress)] if progress is not None else []), *callbacks]  # fmt: skip
+    loop = _Loop(plant, ctrl, _feedforward(model, optimizer, trajectory, n, fast), trajectory, n)
     params = list(model.parameters()) if model is not None else []
-
-    q = _start(plant, trajectory, ctrl, reset)
-    qd_m = measure_velocity().tolist() if measure_velocity is not None else None
-
-    hist = History.for_joints(n)
-    inv_n = 1.0 / n_samples
-    zeros = [0.0] * n
+    keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
+    hist = history if history is not None else History(n)
+    q = start_measurement(plant, trajectory, ctrl, reset)
+    qd_m = loop.measure_velocity().tolist() if loop.measure_velocity is not None else None
     for r in range(repetitions):
         rep = start_repetition + r
-        if rep in events:
-            events[rep](plant)
-        se, sff, sfb, stot = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
-        tracing = r in keep
-        if tracing:
-            tr_q, tr_ff, tr_fb, tr_v = [], [], [], []
-        for k in range(n_samples):
-            qdk = qd_list[k]
-            v_fb = ctrl.feedback_voltage(qdk, vd_list[k], q, qd_m)
-            if model is None:
-                v_ff = zeros
-            elif use_fast:
-                fk = rows[k]
-                v_ff = [dot(f, w).item() for f, w in zip(fk, weights, strict=True)]
-                if learning:
-                    update(fk, v_fb)
-            elif not learning:
-                v_ff = v_ff_all[k]
-            else:
-                v_ff_t = model(*samples[k])
-                v_ff = v_ff_t.detach().to(torch.float64).tolist()
-                optimizer.zero_grad(set_to_none=True)
-                fel_backward(v_ff_t, torch.tensor(v_fb, dtype=v_ff_t.dtype))
-                optimizer.step()
-            v = [a + b for a, b in zip(v_ff, v_fb, strict=True)]
-            for j in range(n):
-                e = qdk[j] - q[j]
-                se[j] += e * e
-                sff[j] += v_ff[j] * v_ff[j]
-                sfb[j] += v_fb[j] * v_fb[j]
-                stot[j] += v[j] * v[j]
-            if tracing:
-                tr_q.append(q)
-                tr_ff.append(v_ff)
-                tr_fb.append(v_fb)
-                tr_v.append(v)
-            if not all(math.isfinite(x) for x in v):
-                hist.stopped = f"non-finite voltage at repetition {rep}, step {k}: {v}"
-                break
-            q = step_list(v) if step_list is not None else plant.step(torch.tensor(v)).tolist()
-            if measure_velocity is not None:
-                qd_m = measure_velocity().tolist()
-            if not all(
-                math.isfinite(a) and abs(a - b) < DIVERGENCE_ERROR
-                for a, b in zip(q, qd_list[(k + 1) % n_samples], strict=True)
-            ):
-                hist.stopped = f"diverged at repetition {rep}, step {k}: q = {q}"
-                break
-        if hist.stopped is not None:
+        for hook in hooks:
+            hook.on_repetition_start(rep, plant)
+        done, q, qd_m = loop.repetition(rep, q, qd_m, r in keep)
+        row, hist.stopped = _mean_squares(rep, done, len(trajectory), params)
+        if row is None:
             break
-        if params and not all(torch.isfinite(p).all() for p in params):
-            # Not recorded: the history ends with the last repetition whose weights are good.
-            hist.stopped = f"non-finite weights after repetition {rep}"
-            break
-        mse = [x * inv_n for x in se]
-        row = (mse, [x * inv_n for x in sff], [x * inv_n for x in sfb], [x * inv_n for x in stot])
-        if not all(math.isfinite(x) for part in row for x in part):
-            # Finite voltages whose squares overflow (absurd gains): a divergence too.
-            hist.stopped = f"non-finite mean squares at repetition {rep}: {row}"
-            break
-        hist._append(rep, *row)
+        hist.append(rep, *row)
         if params and ((r + 1) % snapshot_every == 0 or r == repetitions - 1 or r == 0):
             hist.weights[rep] = [p.detach().clone() for p in params]
-        if tracing:
-            hist.traces[rep] = {
-                "t": trajectory.t.clone(),
-                "q_desired": trajectory.q.clone(),
-                "q": torch.tensor(tr_q, dtype=torch.float64),
-                "v_ff": torch.tensor(tr_ff, dtype=torch.float64),
-                "v_fb": torch.tensor(tr_fb, dtype=torch.float64),
-                "v": torch.tensor(tr_v, dtype=torch.float64),
-            }
-        if writer is not None:
-            _log(writer, rep, model, *row)
-        if progress is not None:
-            progress(1)
+        if done.trace is not None:
+            hist.traces[rep] = _trace_tensors(trajectory, done.trace)
+        for hook in hooks:
+            hook.on_repetition_end(rep, hist)
     return hist

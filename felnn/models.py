@@ -21,12 +21,12 @@ __all__ = ["MODELS", "BasisInverseDynamics", "MLPInverseDynamics", "Table1Basis"
 class Table1Basis:
     """The 43 subsystems of Table 1 as a pluggable basis.
 
-    A basis is any object with ``sizes`` (functions per joint), ``names`` and a call
-    ``basis(q, qd, qdd) -> tuple of (..., sizes[j]) tensors``. The 6-DOF symbolic basis
-    follows the same protocol.
+    It is a :class:`felnn.interfaces.Basis`, as the generated symbolic basis and the
+    regressor basis of any arm are.
     """
 
     sizes = TABLE1_SIZES
+    n_joints = 3
 
     def __init__(self, sign_width: float = DEFAULT_SIGN_WIDTH) -> None:
         if not sign_width > 0:

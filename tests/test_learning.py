@@ -92,11 +92,16 @@ def test_cli_rejects_negative_tau(capsys):
     assert "-5" in capsys.readouterr().err
 
 
-def _tags(logdir):
+def _accumulator(logdir):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "images": 0})
     acc.Reload()
+    return acc
+
+
+def _tags(logdir):
+    acc = _accumulator(logdir)
     return set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
 
 
@@ -110,9 +115,16 @@ def test_smoke_every_preset_through_the_cli(tmp_path, preset, capsys):
     res = json.loads((out / "results.json").read_text())
     assert res["repetitions_done"] == 3 and len(res["weights"]) == 43
     scalars, images = _tags(out)
-    expected = {f"tracking/mse_joint{j}" for j in (1, 2, 3)} | {"voltage/ms_ff", "voltage/ms_fb", "voltage/ms_total"}
-    expected |= {f"weights/joint{j}/{k}" for j, n in ((1, 17), (2, 16), (3, 10)) for k in range(1, n + 1)}
-    assert expected <= scalars
+    expected = {f"tracking/rms_error_mrad/joint{j}" for j in (1, 2, 3)} | {"tracking/rms_error_mrad/mean"}
+    expected |= {f"voltage/{v}_rms_V/{j}" for v in ("feedforward", "feedback", "total") for j in ("joint1", "mean")}
+    # Weights by subsystem: joint 2's fifth Table-1 term is C23 qdd2 ... in a readable tag.
+    expected |= {"weights/joint1/01_dd1", "weights/joint1/03_S2pow2_dd1", "weights/joint3/09_sig_d3"}
+    assert expected <= scalars, sorted(scalars)[:20]
+    assert sum(t.startswith("weights/") for t in scalars) == 43
+    # The RMS error reads in mrad: joint 2's first repetition of Exp I is a few mrad, not 1e-5.
+    acc = _accumulator(out)
+    first = acc.Scalars("tracking/rms_error_mrad/joint2")[0].value
+    assert first == pytest.approx(1e3 * res["mse"][0][1] ** 0.5, rel=1e-6) and 1 < first < 1000
     for name in ("mse", "fig8_training", "fig9_voltages", "fig10_test", "fig12_mean_squares"):
         assert (out / f"{name}.png").exists()
         assert f"figures/{name}" in images
@@ -129,21 +141,22 @@ def test_checkpoint_resume_equals_uninterrupted_run(tmp_path, monkeypatch):
     cfg = dict(repetitions=5, checkpoint_every=2, figures=False, tau=100.0)
     full = ex.run_experiment(ExperimentConfig.preset("exp4", logdir=str(tmp_path / "a"), payload_at=3, **cfg))
 
-    real_run, calls = ex.run, {"n": 0}
+    import felnn.learning as learning
 
-    def interrupting_run(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 4:  # call 1 is the test-pattern evaluation: this is repetition 2
+    real_repetition = learning._Loop.repetition
+
+    def interrupted_repetition(self, rep, *a, **k):
+        if rep == 2:  # a Ctrl-C in the middle of repetition 2
             raise KeyboardInterrupt
-        return real_run(*a, **k)
+        return real_repetition(self, rep, *a, **k)
 
     config_b = ExperimentConfig.preset("exp4", logdir=str(tmp_path / "b"), payload_at=3, **cfg)
-    monkeypatch.setattr(ex, "run", interrupting_run)
+    monkeypatch.setattr(learning._Loop, "repetition", interrupted_repetition)
     with pytest.raises(KeyboardInterrupt):
         ex.run_experiment(config_b)
     ck = torch.load(tmp_path / "b" / "exp4" / "checkpoint.pt", weights_only=True)
     assert ck["next_repetition"] == 2
-    monkeypatch.setattr(ex, "run", real_run)
+    monkeypatch.setattr(learning._Loop, "repetition", real_repetition)
     resumed = ex.run_experiment(config_b)
     assert resumed["mse_joint2"] == full["mse_joint2"]
     assert resumed["ms_fb"] == full["ms_fb"]

@@ -21,6 +21,7 @@ import torch
 
 import felnn
 import felnn.experiments as ex
+import felnn.learning as learning
 from felnn import (
     BasisInverseDynamics,
     ExperimentConfig,
@@ -360,13 +361,15 @@ def test_a_moved_run_folder_resumes_paths_and_switches_are_not_identity(tmp_path
     _interrupted_at(tmp_path / "a", 3)  # checkpoint at repetition 2
     (tmp_path / "b").mkdir()
     (tmp_path / "a" / "exp2").rename(tmp_path / "b" / "moved")
-    real, calls = ex.run, {"n": 0}
+    calls = {"n": 0}
+    _interrupting_repetition(monkeypatch, 0, lambda: None)
+    counted = learning._Loop.repetition
 
     def counting(*a, **k):
         calls["n"] += 1
-        return real(*a, **k)
+        return counted(*a, **k)
 
-    monkeypatch.setattr(ex, "run", counting)
+    monkeypatch.setattr(learning._Loop, "repetition", counting)
     moved = _short(tmp_path / "b", name="moved", figures=True, checkpoint_every=3)
     res = ex.run_experiment(moved)
     assert calls["n"] == 2  # repetitions 2 and 3 only: it resumed
@@ -374,6 +377,22 @@ def test_a_moved_run_folder_resumes_paths_and_switches_are_not_identity(tmp_path
 
 
 # ---------------------------------------------------------------------- interrupts
+def _interrupting_repetition(monkeypatch, at_call: int, action):
+    """Run ``action`` as repetition number ``at_call`` (counting every repetition the
+    process runs, a one-repetition test evaluation included) starts."""
+    real = learning._Loop.repetition
+    calls = {"n": 0}
+
+    def wrapped(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == at_call:
+            action()
+        return real(*a, **k)
+
+    monkeypatch.setattr(learning._Loop, "repetition", wrapped)
+    return real
+
+
 def _interrupting(monkeypatch, name: str, at_call: int, action):
     real = getattr(ex, name)
     calls = {"n": 0}
@@ -413,12 +432,12 @@ def test_interrupt_between_history_and_snapshot_resumes_exactly(tmp_path, monkey
 
 def test_one_sigint_finishes_the_repetition_and_checkpoints_it(tmp_path, monkeypatch):
     full = ex.run_experiment(_short(tmp_path / "a"))
-    # run() call 2 is repetition 1: the signal arrives as it starts.
-    real = _interrupting(monkeypatch, "run", 2, lambda: os.kill(os.getpid(), signal.SIGINT))
+    # Repetition call 2 is repetition 1: the signal arrives as it starts.
+    real = _interrupting_repetition(monkeypatch, 2, lambda: os.kill(os.getpid(), signal.SIGINT))
     with pytest.raises(RunInterrupted) as info:
         ex.run_experiment(_short(tmp_path / "b"))
     assert info.value.next_repetition == 2  # repetition 1 was finished, not thrown away
-    monkeypatch.setattr(ex, "run", real)
+    monkeypatch.setattr(learning._Loop, "repetition", real)
     assert ex.run_experiment(_short(tmp_path / "b"))["mse_joint2"] == full["mse_joint2"]
 
 
@@ -429,14 +448,14 @@ def test_double_sigint_stops_at_once_with_a_valid_checkpoint(tmp_path, monkeypat
         os.kill(os.getpid(), signal.SIGINT)
         os.kill(os.getpid(), signal.SIGINT)
 
-    real = _interrupting(monkeypatch, "run", 3, twice)
+    real = _interrupting_repetition(monkeypatch, 3, twice)
     with pytest.raises(RunInterrupted) as info:
         ex.run_experiment(_short(tmp_path / "b"))
     folder = tmp_path / "b" / "exp2"
     assert info.value.next_repetition == 2
     assert storage.load_checkpoint(folder / "checkpoint.pt")[0]["next_repetition"] == 2
     assert not list(folder.glob("*.tmp")) and not list(folder.glob(".*.tmp"))
-    monkeypatch.setattr(ex, "run", real)
+    monkeypatch.setattr(learning._Loop, "repetition", real)
     assert ex.run_experiment(_short(tmp_path / "b"))["mse_joint2"] == full["mse_joint2"]
 
 
@@ -518,9 +537,9 @@ _DAMAGE = {
 
 
 def _interrupted_at(tmp_path, rep_calls: int):
-    """A run stopped by Ctrl-C during run() call ``rep_calls``: its checkpoints are there."""
+    """A run stopped by Ctrl-C in repetition call ``rep_calls``: its checkpoints are there."""
     config = _short(tmp_path, checkpoint_every=1)
-    real = ex.run
+    real = learning._Loop.repetition
     calls = {"n": 0}
 
     def stop(*a, **k):
@@ -529,12 +548,12 @@ def _interrupted_at(tmp_path, rep_calls: int):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    ex.run = stop
+    learning._Loop.repetition = stop
     try:
         with pytest.raises(RunInterrupted):
             ex.run_experiment(config)
     finally:
-        ex.run = real
+        learning._Loop.repetition = real
     return config
 
 
