@@ -28,7 +28,7 @@ import time
 
 import torch
 
-from felnn.plant import PumaPlant
+from felnn.plant import PumaPlant, symbolic_true_weights
 from felnn.plant.chain import puma260_chain
 from felnn.plant.rne import rne
 from felnn.storage import atomic_write_json
@@ -57,7 +57,7 @@ bases = {
     f"generated basis, {sum(plant.basis().sizes)} merged (torch)": (plant.basis(), plant.true_weights()),
     f"generated basis, {sum(paper_form.sizes)} paper form (torch)": (
         paper_form,
-        paper_form.true_weights(chain, plant.params.motors_for(6)),
+        symbolic_true_weights(paper_form, chain, plant.params.motors_for(6)),
     ),
 }
 

@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 import felnn
-from felnn.experiments import _make_plant, _trajectory, evaluate
+from felnn.builders import make_plant, make_trajectory
+from felnn.experiments import evaluate
 from felnn.figures import _save, plt
 from felnn.storage import atomic_write_json, atomic_write_text
 
@@ -38,8 +39,8 @@ def first(curve, level):
 rows, curves = [], {}
 for robot in args.robots.split(","):
     base = felnn.ExperimentConfig.preset("exp2", robot=robot, figures=False)
-    plant = _make_plant(base)
-    pd_train = evaluate(None, _trajectory("training", base, plant), base).mse[0]
+    plant = make_plant(base)
+    pd_train = evaluate(None, make_trajectory("training", base, plant), base).mse[0]
     plant.close()
     for rule in args.rules.split(","):
         config = felnn.ExperimentConfig.preset(

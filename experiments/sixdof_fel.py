@@ -29,6 +29,7 @@ import torch
 import felnn
 from felnn.experiments import ExperimentConfig
 from felnn.figures import _save, plt
+from felnn.plant import symbolic_true_weights
 from felnn.plant.chain import puma260_chain
 from felnn.storage import atomic_write_json, atomic_write_text
 
@@ -91,7 +92,11 @@ for rule in args.rules.split(","):
     opt = felnn.make_learning_rule(config, model, train)
     with felnn.PumaPlant(dof=6) as p:
         h = felnn.run(p, model, pd, train, args.repetitions, opt, keep_traces=())
-        truth = p.true_weights() if args.basis == "merged" else basis.true_weights(p.chain, p.params.motors_for(6))
+        truth = (
+            p.true_weights()
+            if args.basis == "merged"
+            else symbolic_true_weights(basis, p.chain, p.params.motors_for(6))
+        )
     after_test = evaluate(model, test)
     pd_train = torch.tensor(results["pd_train_mse"])
     diverged = torch.full((6,), float("inf"))  # a run that stopped in its first repetition

@@ -11,8 +11,6 @@ import copy
 import json
 import math
 import random
-import signal
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -20,13 +18,21 @@ from pathlib import Path
 import torch
 
 from felnn import storage
-from felnn.config import CONFIG_RULES, TABLE2_TAU, ConfigMismatchError, ExperimentConfig
-from felnn.control import FELController, PDController
-from felnn.learning import History, RunCallback, run
-from felnn.models import BasisInverseDynamics, make_model
-from felnn.optim import make_optimizer
-from felnn.storage import CorruptFileError, RunLock
-from felnn.trajectory import Trajectory, exciting_pattern, test_pattern, training_pattern
+from felnn.builders import (
+    make_feedback,
+    make_learning_rule,
+    make_model_for,
+    make_plant,
+    make_trajectory,
+)
+from felnn.checkpointing import Checkpoints, Interrupts, RunInterrupted, resume_from
+from felnn.config import CONFIG_RULES, TABLE2_TAU, ExperimentConfig
+from felnn.control import FELController
+from felnn.learning import History, run
+from felnn.models import BasisInverseDynamics
+from felnn.reports import recovery, relative_weight_error, weight_report, weights_markdown
+from felnn.storage import RunLock
+from felnn.trajectory import Trajectory
 
 __all__ = [
     "CONFIG_RULES",
@@ -35,26 +41,10 @@ __all__ = [
     "RunInterrupted",
     "evaluate",
     "make_learning_rule",
+    "make_model_for",
     "run_experiment",
     "weight_report",
 ]
-
-_TRAJECTORIES = {"training": training_pattern, "test": test_pattern, "exciting": exciting_pattern}
-
-
-def make_learning_rule(config: ExperimentConfig, model, train: Trajectory) -> torch.optim.Optimizer:
-    """The optimizer that ``config.rule`` names, with that rule's options, for ``model``
-    trained on ``train``. The normalizing scales come from the desired training
-    trajectory only."""
-    if config.rule == "adam":
-        return torch.optim.Adam(model.parameters(), **config.adam)
-    if config.rule == "paper":
-        return make_optimizer("paper", model.parameters(), tau=config.tau_for(model), dt=config.control_dt)
-    scales = list(model.subsystem_scales(train.q, train.qd, train.qdd))
-    options = dict(getattr(config, config.rule))
-    if config.rule == "normalized":
-        options["dt"] = config.control_dt
-    return make_optimizer(config.rule, model.parameters(), scales=scales, **options)
 
 
 def _seed(seed: int) -> None:
@@ -62,185 +52,17 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _make_plant(config: ExperimentConfig):
-    # Imported here: only the experiment harness (not the learner) touches the plant.
-    from felnn.plant import ROBOTS, ArmPlant, PumaPlant
-
-    if config.robot == "puma":
-        return PumaPlant(physics_dt=config.physics_dt, control_dt=config.control_dt)
-    if config.robot in ROBOTS:
-        return ArmPlant.preset(config.robot, physics_dt=config.physics_dt, control_dt=config.control_dt)
-    return ArmPlant(config.robot, physics_dt=config.physics_dt, control_dt=config.control_dt)
-
-
-def make_model_for(config: ExperimentConfig, plant=None):
-    """The (fresh, untrained) model that ``config.model`` names; on another robot than
-    the PUMA the basis is ``plant.basis()`` (the arm's regressor, from its kinematics)."""
-    n = 3 if plant is None else plant.dof
-    if config.model == "mlp":
-        return make_model("mlp", hidden=config.mlp_hidden, n_joints=n)
-    if config.robot != "puma":
-        return make_model("basis", basis=plant.basis())
-    return make_model("basis")
-
-
-def _trajectory(name: str, config: ExperimentConfig, plant) -> Trajectory:
-    """A named pattern: the paper's on the PUMA; on another arm, designed for it
-    (``"training"`` and ``"exciting"`` are then both :func:`felnn.exciting_pattern`)."""
-    if config.robot == "puma":
-        return _TRAJECTORIES[name](config.control_dt)
-    return test_pattern(plant) if name == "test" else exciting_pattern(plant)
-
-
-def _feedback(config: ExperimentConfig, plant) -> PDController:
-    """The PD loop of ``config``; a gain of ``"auto"`` comes from :meth:`PDController.for_plant`."""
-    kp, kd = config.kp, config.kd
-    if "auto" in (kp, kd):
-        auto = PDController.for_plant(plant, velocity=config.velocity)
-        kp = auto.kp if kp == "auto" else kp
-        kd = auto.kd if kd == "auto" else kd
-    return PDController(kp, kd, config.control_dt, n_joints=plant.dof, velocity=config.velocity)
-
-
 def evaluate(model, trajectory: Trajectory, config: ExperimentConfig, payload: float = 0.0) -> History:
     """One repetition of ``trajectory`` on a fresh plant, no learning, traces kept."""
-    plant = _make_plant(config)
+    plant = make_plant(config)
     try:
         if payload:
             plant.attach_payload(payload)
-        pd = _feedback(config, plant)
+        pd = make_feedback(config, plant)
         ctrl = FELController(model, pd, config.feedback_delay)
         return run(plant, model, pd, trajectory, 1, None, controller=ctrl, keep_traces=(0,))
     finally:
         plant.close()
-
-
-def weight_report(model, true_weights) -> list[dict]:
-    """Each learned weight beside the true one (Table 1 order), with relative error."""
-    rows = []
-    names = model.basis.names
-    for j, (w, t) in enumerate(zip(model.weights, true_weights, strict=True)):
-        for k, (a, b) in enumerate(zip(w.tolist(), t.tolist(), strict=True)):
-            rows.append({
-                "joint": j + 1, "k": k + 1, "name": names[j][k], "learned": a, "true": b,
-                "rel_error": abs(a - b) / abs(b) if b != 0 else None,
-            })  # fmt: skip
-    return rows
-
-
-def _weights_markdown(rows: list[dict]) -> str:
-    """The learned weights beside the true ones, as a Markdown table."""
-    lines = ["| joint | k | subsystem | learned | true | rel. error |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        err = "-" if r["rel_error"] is None else f"{r['rel_error']:.3f}"
-        lines.append(f"| {r['joint']} | {r['k']} | `{r['name']}` | {r['learned']:.5g} | {r['true']:.5g} | {err} |")
-    return "\n".join(lines) + "\n"
-
-
-def _relative_weight_error(model, true_weights) -> list[float]:
-    return [((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, true_weights, strict=True)]
-
-
-def _recovery(mse2: list[float], at: int) -> dict:
-    """Spike and repetitions to recover after a change before repetition ``at``."""
-    if at <= 0 or at >= len(mse2):
-        return {}
-    before = mse2[at - 1]
-    after = mse2[at:]
-    recovered = next((i for i, v in enumerate(after) if v <= 1.1 * before), None)
-    return {
-        "mse_before_payload": before,
-        "mse_at_payload": after[0],
-        "spike_ratio": after[0] / before,
-        "repetitions_to_recover": recovered,
-        "recovery_threshold": "joint-2 MSE back within 10% of the repetition before the payload",
-    }
-
-
-class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) ended a run.
-
-    Attributes:
-        checkpoint: The checkpoint the run resumes from, or None if nothing was written.
-        next_repetition: The repetition a resumed run starts with.
-    """
-
-    def __init__(self, checkpoint: Path | None, next_repetition: int) -> None:
-        super().__init__()
-        self.checkpoint = checkpoint
-        self.next_repetition = next_repetition
-
-
-class _Interrupts:
-    """SIGINT during a run, made safe.
-
-    The first SIGINT asks the loop to stop at the end of the current repetition; a
-    second one stops at once. Neither ever lands inside a checkpoint write
-    (:meth:`critical`). Only the main thread can own signals; elsewhere nothing changes.
-    """
-
-    def __init__(self) -> None:
-        self.requested = 0
-        self._critical = 0
-        self._installed = False
-        self._old = None
-
-    def __enter__(self) -> _Interrupts:
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-            self._installed = True
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        self.requested += 1
-        if self.requested >= 2 and not self._critical:
-            raise KeyboardInterrupt
-
-    def begin(self) -> None:
-        """Enter a section that no SIGINT may interrupt (a checkpoint write)."""
-        self._critical += 1
-
-    def end(self) -> None:
-        self._critical -= 1
-
-    def __exit__(self, *exc) -> None:
-        if self._installed:
-            signal.signal(signal.SIGINT, self._old)
-            self._installed = False
-
-
-def _snapshot(rep: int, model, optimizer, plant, ctrl, history: History, fixed: dict) -> dict:
-    """Everything a checkpoint holds, taken in one step at a repetition boundary.
-
-    The history is part of it, so that the history and the state always belong to the
-    same repetition; ``fixed`` carries what does not change (config, test baseline).
-    """
-    return {
-        "next_repetition": rep,
-        "model": copy.deepcopy(model.state_dict()),
-        "optimizer": copy.deepcopy(optimizer.state_dict()),
-        "plant": plant.get_state(),
-        "controller": ctrl.state_dict(),
-        "rng": torch.get_rng_state(),
-        "history": history.state_dict(),
-        **fixed,
-    }
-
-
-def _resume(ckpt_path: Path, config: ExperimentConfig) -> dict | None:
-    try:
-        found = storage.load_checkpoint(ckpt_path)
-    except CorruptFileError as e:
-        raise CorruptFileError(f"{e}; start over with --no-resume (resume=False in Python)") from e
-    if found is None:
-        return None
-    ck, _ = found
-    if not isinstance(ck.get("config"), dict):
-        raise CorruptFileError(f"{ckpt_path} holds no config")
-    differences = config.differences(ck["config"])
-    if differences:
-        raise ConfigMismatchError(ckpt_path, differences)
-    return ck
 
 
 def _prepare_out_dir(out: Path) -> None:
@@ -276,23 +98,23 @@ def run_experiment(config: ExperimentConfig, *, resume: bool = True, progress: b
     config = ExperimentConfig.from_dict(config.to_dict())  # validated again: fields may have been set since
     out = config.out_dir
     _prepare_out_dir(out)
-    with RunLock(out), _Interrupts() as interrupts:
+    with RunLock(out), Interrupts() as interrupts:
         return _run_locked(config, out, resume, progress, interrupts)
 
 
-def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: bool, interrupts: _Interrupts) -> dict:
+def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: bool, interrupts: Interrupts) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     ckpt_path = out / "checkpoint.pt"
-    ck = _resume(ckpt_path, config) if resume else None
+    ck = resume_from(ckpt_path, config) if resume else None
     _seed(config.seed)
-    plant = _make_plant(config)
+    plant = make_plant(config)
     try:
-        train = _trajectory(config.train, config, plant)
-        test = _trajectory(config.test, config, plant) if config.test else None
+        train = make_trajectory(config.train, config, plant)
+        test = make_trajectory(config.test, config, plant) if config.test else None
         model = make_model_for(config, plant)
         optimizer = make_learning_rule(config, model, train)
-        pd = _feedback(config, plant)
+        pd = make_feedback(config, plant)
         ctrl = FELController(model, pd, config.feedback_delay)
         history = History.for_joints(train.n_joints)
         start, fixed = 0, {"config": config.to_dict(), "before_test": None}
@@ -324,40 +146,12 @@ def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: boo
         plant.close()
 
 
-class _Checkpoints(RunCallback):
-    """Snapshot at every repetition boundary, written every ``checkpoint_every``
-    repetitions and at the end; a requested stop (the first Ctrl-C) ends the run at
-    the boundary, after the snapshot."""
-
-    def __init__(self, config, parts: tuple, fixed: dict, path: Path, writer, interrupts: _Interrupts, start: int,
-                 history: History) -> None:  # fmt: skip
-        self.config, self.parts, self.fixed, self.path = config, parts, fixed, path
-        self.writer, self.interrupts = writer, interrupts
-        self.snapshot = _snapshot(start, *parts, history, fixed)
-
-    def write(self, snapshot: dict) -> None:
-        self.interrupts.begin()
-        try:
-            storage.save_checkpoint(self.path, snapshot)
-            self.writer.flush()
-        finally:
-            self.interrupts.end()
-
-    def on_repetition_end(self, repetition: int, history: History) -> None:
-        done = repetition + 1
-        self.snapshot = _snapshot(done, *self.parts, history, self.fixed)
-        if done % self.config.checkpoint_every == 0 or done == self.config.repetitions:
-            self.write(self.snapshot)
-        if self.interrupts.requested:
-            raise KeyboardInterrupt
-
-
 def _train(config, plant, model, optimizer, pd, ctrl, train, history, start, fixed, writer, ckpt_path, progress,
            interrupts) -> History:  # fmt: skip
     """The repetitions from ``start`` on, in one :func:`felnn.run`, with checkpoints;
     returns the history of the good repetitions (its ``stopped`` says why the run ended
     early, if it did)."""
-    saver = _Checkpoints(config, (model, optimizer, plant, ctrl), fixed, ckpt_path, writer, interrupts, start, history)
+    saver = Checkpoints(config, (model, optimizer, plant, ctrl), fixed, ckpt_path, writer, interrupts, start, history)
     if start >= config.repetitions or history.stopped is not None:
         return history
     keep = {0, config.repetitions - 1}
@@ -418,7 +212,7 @@ def _write_outputs(config, out: Path, model, plant, history, fixed, train, test,
     writer.add_hparams(hparams, metrics, run_name=".")
     storage.atomic_write_json(out / "results.json", results)
     if "weights" in results:
-        storage.atomic_write_text(out / "weights.md", _weights_markdown(results["weights"]))
+        storage.atomic_write_text(out / "weights.md", weights_markdown(results["weights"]))
     return results
 
 
@@ -464,10 +258,10 @@ def _results(config, model, plant, history: History, fixed, train, test, wall) -
         if why_before is None and why_after is None:
             res["_test_traces"] = {"before": before.traces[0], "after": after.traces[0]}
     if config.payload_at is not None:
-        res["payload"] = _recovery(res["mse_joint2"], config.payload_at)
+        res["payload"] = recovery(res["mse_joint2"], config.payload_at)
     if isinstance(model, BasisInverseDynamics):
         truth = plant.true_weights()
-        res["weight_rel_error"] = _relative_weight_error(model, truth)
+        res["weight_rel_error"] = relative_weight_error(model, truth)
         res["weights"] = weight_report(model, truth)
         res["contributions_joint1"] = model.contributions(train.q, train.qd, train.qdd)[0].tolist()
     return res

@@ -305,7 +305,7 @@ def divergence_trials(root: Path, tally: Tally, rules=("paper", "normalized", "n
             "test evaluation": (2, 100),
         }.items():
             made = {"n": 0}
-            real = ex._make_plant
+            real = ex.make_plant
 
             def faulty(config, _at=at_step, _index=plant_index, _made=made, _real=real):
                 plant = _real(config)
@@ -319,11 +319,11 @@ def divergence_trials(root: Path, tally: Tally, rules=("paper", "normalized", "n
             model = "mlp" if rule == "adam" else "basis"
             args = ["run", "exp2", "--rule", rule, "--model", model, "--repetitions", str(reps), "--logdir",
                     str(root), "--name", name, "--quiet"]  # fmt: skip
-            ex._make_plant = faulty
+            ex.make_plant = faulty
             try:
                 code = cli_main(args)
             finally:
-                ex._make_plant = real
+                ex.make_plant = real
             held, note = _consistent_after_divergence(folder, code, where)
             tally.add("divergence", held, False, f"{rule} {where}: {note}")
 

@@ -11,7 +11,7 @@ import torch
 from conftest import PHYSICS_RTOL
 
 import felnn
-from felnn.plant import ArmPlant, JointMotor, URDFError, load_urdf
+from felnn.plant import ArmPlant, JointMotor, URDFError, load_urdf, symbolic_true_weights
 from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.chain import puma260_chain
 from felnn.plant.urdf import chain_to_urdf
@@ -327,21 +327,21 @@ def test_cli_runs_on_a_named_robot_and_resumes_exactly(tmp_path):
     assert main([*args, "--name", "a"]) == 0
     full = json.loads((tmp_path / "a" / "results.json").read_text())
     assert len(full["mse_first"]) == 7 and full["config"]["kp"] == "auto"
-    import felnn.experiments as ex
+    import felnn.learning as learning
 
-    real, calls = ex.run, {"n": 0}
+    real, calls = learning._Loop.repetition, {"n": 0}
 
     def stop_third(*a, **k):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == 3:  # a Ctrl-C in repetition 2
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    ex.run = stop_third
+    learning._Loop.repetition = stop_third
     try:
         assert main([*args, "--name", "b"]) == 130
     finally:
-        ex.run = real
+        learning._Loop.repetition = real
     assert main([*args, "--name", "b"]) == 0
     resumed = json.loads((tmp_path / "b" / "results.json").read_text())
     assert resumed["mse_joint2"] == full["mse_joint2"] and resumed["weights"] == full["weights"]
@@ -503,7 +503,7 @@ def test_the_symbolic_basis_of_any_frames_matches_pinocchio(name, payload, tmp_p
             plant.attach_payload(payload)
         q, qd, qdd = _states(plant.arm, 200)
         ref = _pinocchio_voltage(_pinocchio(path, plant.arm, payload), plant, q, qd, qdd)
-        w = basis.true_weights(plant.chain, plant.motors)
+        w = symbolic_true_weights(basis, plant.chain, plant.motors)
         v = torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)
         assert _rel(v, ref) < PHYSICS_RTOL
 

@@ -20,6 +20,8 @@ import pytest
 import torch
 
 import felnn
+import felnn.builders as builders
+import felnn.checkpointing as checkpointing
 import felnn.experiments as ex
 import felnn.learning as learning
 from felnn import (
@@ -222,7 +224,7 @@ def test_the_pattern_periods_the_config_checks_are_the_patterns(tmp_path):
     from felnn.config import PATTERN_PERIODS
 
     for name, period in PATTERN_PERIODS.items():
-        assert ex._TRAJECTORIES[name]().duration == pytest.approx(period)
+        assert builders.PATTERNS[name]().duration == pytest.approx(period)
 
 
 class _Shouting(PDController):
@@ -393,8 +395,8 @@ def _interrupting_repetition(monkeypatch, at_call: int, action):
     return real
 
 
-def _interrupting(monkeypatch, name: str, at_call: int, action):
-    real = getattr(ex, name)
+def _interrupting(monkeypatch, name: str, at_call: int, action, module=ex):
+    real = getattr(module, name)
     calls = {"n": 0}
 
     def wrapped(*a, **k):
@@ -403,7 +405,7 @@ def _interrupting(monkeypatch, name: str, at_call: int, action):
             action()
         return real(*a, **k)
 
-    monkeypatch.setattr(ex, name, wrapped)
+    monkeypatch.setattr(module, name, wrapped)
     return real
 
 
@@ -418,12 +420,12 @@ def test_interrupt_between_history_and_snapshot_resumes_exactly(tmp_path, monkey
     full = ex.run_experiment(ExperimentConfig.preset("exp4", logdir=str(tmp_path / "a"), **cfg))
     config_b = ExperimentConfig.preset("exp4", logdir=str(tmp_path / "b"), **cfg)
     # _snapshot call 1 is the start; call 4 comes right after repetition 2 joined the history.
-    real = _interrupting(monkeypatch, "_snapshot", 4, _raise_interrupt)
+    real = _interrupting(monkeypatch, "snapshot", 4, _raise_interrupt, module=checkpointing)
     with pytest.raises(RunInterrupted) as info:
         ex.run_experiment(config_b)
     ck, _ = storage.load_checkpoint(tmp_path / "b" / "exp4" / "checkpoint.pt")
     assert ck["next_repetition"] == len(ck["history"]["repetitions"]) == info.value.next_repetition
-    monkeypatch.setattr(ex, "_snapshot", real)
+    monkeypatch.setattr(checkpointing, "snapshot", real)
     resumed = ex.run_experiment(config_b)
     assert resumed["mse_joint2"] == full["mse_joint2"] and len(resumed["mse_joint2"]) == 6
     assert resumed["payload"] == full["payload"]

@@ -11,6 +11,7 @@ from conftest import PHYSICS_RTOL
 
 import felnn
 from felnn import BasisInverseDynamics, Puma260Params, PumaPlant, table1_features
+from felnn.plant import symbolic_true_weights
 from felnn.plant.chain import puma260_chain
 from felnn.plant.table1_weights import table1_true_weights
 from felnn.symbolic import KINDS, derive, lumped_parameters, symbolic_basis
@@ -104,7 +105,7 @@ def test_basis_times_true_weights_is_rne_and_pybullet(dof, payload):
     candidates = {"plant": (plant.basis(), plant.true_weights())}
     for merge in ("compact", "kind", "all", "none"):
         basis = symbolic_basis(nominal, merge=merge, gravity=p.gravity, sign_width=p.coulomb_width)
-        candidates[merge] = (basis, basis.true_weights(chain, motors))
+        candidates[merge] = (basis, symbolic_true_weights(basis, chain, motors))
     for name, (basis, weights) in candidates.items():
         v = torch.stack([f @ w for f, w in zip(basis(q, qd, qdd), weights)], -1).numpy()
         assert (np.abs(v - ref).max(0) / scale).max() < PHYSICS_RTOL, name
@@ -148,7 +149,7 @@ def test_compact_three_dof_basis_is_table1(params, payload):
     basis = symbolic_basis(puma260_chain(params), gravity=params.gravity, sign_width=params.coulomb_width)
     assert basis.sizes == (17, 16, 10)
     generated = basis(q, qd, qdd)
-    w_gen = basis.true_weights(chain, params.motors)
+    w_gen = symbolic_true_weights(basis, chain, params.motors)
     w_table = table1_true_weights(params, chain)
     for j in range(3):
         matches = _signed_matches(table[j], generated[j])
@@ -240,7 +241,7 @@ def test_every_form_is_exact_on_an_arm_with_three_parallel_joints(merge):
     )
     motors = Puma260Params().motors_for(6)[:4]
     basis = symbolic_basis(chain, merge=merge)
-    weights = basis.true_weights(chain, motors)
+    weights = symbolic_true_weights(basis, chain, motors)
     q, qd, qdd = _states(4, 30, seed=7)
     v = torch.stack([f @ w for f, w in zip(basis(q, qd, qdd), weights)], -1).numpy()
     ref = np.stack([
@@ -326,7 +327,7 @@ def test_an_oblique_axis_derives_and_matches_newton_euler(tmp_path):
     chain = Chain(origins=puma.origins, axes=((0.0, 0.0, 1.0), (0.6, 0.8, 0.0), (0.0, 0.6, -0.8)), bodies=puma.bodies)
     basis = symbolic_basis(chain, merge="kind", cache_dir=tmp_path)
     motor = SimpleNamespace(armature=0.0, viscous=0.0, coulomb=0.0, gain=1.0)
-    w = basis.true_weights(chain, [motor] * 3)
+    w = symbolic_true_weights(basis, chain, [motor] * 3)
     g = torch.Generator().manual_seed(3)
     q, qd, qdd = (torch.randn(100, 3, generator=g, dtype=torch.float64) for _ in range(3))
     v = torch.stack([f @ wj for f, wj in zip(basis(q, qd, qdd), w, strict=True)], -1)

@@ -7,6 +7,7 @@ computed-torque baseline and reports read ``inverse_dynamics`` or ``true_weights
 
 from felnn.plant.arm import ArmBody, ArmJoint, ArmModel, URDFError, load_urdf
 from felnn.plant.arm_plant import ROBOTS, ArmPlant, JointMotor
+from felnn.plant.basis_weights import symbolic_true_weights
 from felnn.plant.params import LinkParams, MotorParams, Puma260Params
 from felnn.plant.puma import MAX_JOINT_SPEED, MAX_PAYLOAD, PAPER_PAYLOAD, PumaPlant
 
@@ -26,4 +27,5 @@ __all__ = [
     "PumaPlant",
     "URDFError",
     "load_urdf",
+    "symbolic_true_weights",
 ]

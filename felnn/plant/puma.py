@@ -22,6 +22,7 @@ import torch
 
 from felnn.plant.arm import arm_from_chain
 from felnn.plant.arm_plant import ArmPlant, JointMotor
+from felnn.plant.basis_weights import symbolic_true_weights
 from felnn.plant.bullet import BulletSim
 from felnn.plant.chain import puma260_chain
 from felnn.plant.ground_truth import forward_dynamics as _forward_dynamics
@@ -175,7 +176,7 @@ class PumaPlant(ArmPlant):
         """
         if self._dof == 3:
             return table1_true_weights(self.params, self._chain, dtype)
-        return self.basis().true_weights(self._chain, self._puma_motors, dtype)
+        return symbolic_true_weights(self.basis(), self._chain, self._puma_motors, dtype)
 
     def basis(self):
         """The subsystem basis that :meth:`true_weights` is the weight vector of.

@@ -26,31 +26,29 @@ monomial. Forms that are identically zero are dropped in all of them.
 description (products of inertia, off-plane centres of mass) as zero, the way Table 1
 does; ``structural=False`` keeps all 10 per link.
 
-:func:`symbolic_basis` returns a :class:`SymbolicBasis` (the basis protocol of
-:class:`felnn.BasisInverseDynamics`), evaluated by a generated module that is cached on
-disk under a hash of the description and regenerated when it changes.
-
-The generator reads only the kinematic description (and, for ``true_weights``, the
-inertial and motor parameters); the learner sees the basis functions only.
+The derivation reads only the kinematic description (and, with ``structural=True``,
+which inertial parameters are exactly zero); :mod:`felnn.symbolic.codegen` turns its
+result into a module, :mod:`felnn.symbolic.basis` evaluates it.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib.util
-import json
 import time
-import warnings
 from dataclasses import dataclass
 from fractions import Fraction
-from pathlib import Path
 
-import torch
-
-from felnn import storage
-from felnn.storage import sha256_file
-
-__all__ = ["KINDS", "SNAP", "SymbolicBasis", "derive", "lumped_parameters", "symbolic_basis"]
+__all__ = [
+    "KINDS",
+    "LINK_PARAMETERS",
+    "MOTOR_PARAMETERS",
+    "SNAP",
+    "Derivation",
+    "Description",
+    "derive",
+    "describe",
+    "form_options",
+    "lumped_parameters",
+]
 
 #: Subsystem kinds, in the paper's order, plus friction (the motor model) and "mixed"
 #: (a subsystem merged across kinds, only with ``merge="all"``).
@@ -59,11 +57,6 @@ KINDS = ("inertia", "centripetal", "coriolis", "gravity", "friction", "mixed")
 #: Link parameter names, in order.
 LINK_PARAMETERS = ("m", "hx", "hy", "hz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")
 MOTOR_PARAMETERS = ("A", "B", "Fc")
-
-_GENERATOR_VERSION = 4
-# The cache key covers the generator's own source too, so that an edited generator
-# never serves a module written by an older one.
-_GENERATOR_SOURCE = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
 
 
 def _rational(x: float) -> Fraction:
@@ -111,7 +104,7 @@ SNAP = 1e-10
 
 
 @dataclass(frozen=True)
-class _Description:
+class Description:
     """What the derivation reads of an arm, from a Chain or a Kinematics alike.
 
     ``rotations[i]``: joint i's fixed frame rotation at q = 0 (3x3 rows), None for the
@@ -133,7 +126,7 @@ class _Description:
                 "gravity": self.gravity}  # fmt: skip
 
 
-def _describe(arm, gravity: float | None, structural: bool | None) -> _Description:
+def describe(arm, gravity: float | None, structural: bool | None) -> Description:
     desc = _normalized(arm, gravity, structural)
     for i, axis in enumerate(desc.axes):
         norm = sum(a * a for a in axis) ** 0.5
@@ -144,7 +137,7 @@ def _describe(arm, gravity: float | None, structural: bool | None) -> _Descripti
     return desc
 
 
-def _normalized(arm, gravity: float | None, structural: bool | None) -> _Description:
+def _normalized(arm, gravity: float | None, structural: bool | None) -> Description:
     """Normalize a :class:`~felnn.plant.chain.Chain`, a :class:`felnn.kinematics.Kinematics`,
     an :class:`~felnn.plant.arm.ArmModel` or a plant holding one of them."""
     from felnn.kinematics import Kinematics
@@ -165,7 +158,7 @@ def _normalized(arm, gravity: float | None, structural: bool | None) -> _Descrip
             origins.append(tuple(_snap(t[a][3]) for a in range(3)))
             axes.append(tuple(_snap(x) for x in z))
         g = arm.gravity if gravity is None else gravity
-        return _Description(tuple(origins), tuple(axes), tuple(rotations), None, float(g))
+        return Description(tuple(origins), tuple(axes), tuple(rotations), None, float(g))
     if not (hasattr(arm, "axes") and hasattr(arm, "origins") and hasattr(arm, "bodies")):
         raise ValueError(
             f"expected a Chain, a Kinematics, an ArmModel or a plant holding one, got {type(arm).__name__}"
@@ -174,17 +167,8 @@ def _normalized(arm, gravity: float | None, structural: bool | None) -> _Descrip
     zeros = None
     if structural:
         zeros = tuple(tuple(k for k, v in p.items() if v == 0.0) for p in lumped_parameters(arm))
-    return _Description(tuple(tuple(o) for o in arm.origins), tuple(tuple(a) for a in arm.axes),
+    return Description(tuple(tuple(o) for o in arm.origins), tuple(tuple(a) for a in arm.axes),
                         (None,) * arm.dof, zeros, float(9.81 if gravity is None else gravity))  # fmt: skip
-
-
-def _link_parameters(arm) -> list[dict[str, float]]:
-    """:func:`lumped_parameters` of a Chain, or the same of an ArmModel's bodies."""
-    if not hasattr(arm, "dynamic_parameters"):
-        return lumped_parameters(arm)
-    # ArmModel rows are pinocchio's order: m, m c, Ixx, Ixy, Iyy, Ixz, Iyz, Izz.
-    order = ("m", "hx", "hy", "hz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
-    return [dict(zip(order, map(float, row), strict=True)) for row in arm.dynamic_parameters()]
 
 
 # ------------------------------------------------------------------ the derivation
@@ -238,7 +222,7 @@ _MERGES = ("compact", "kind", "all", "none")
 _ELIMINATE = ("sin", "cos")
 
 
-def _form(merge: str, angle_sums: bool | None, eliminate: str | None) -> tuple[str, bool, str]:
+def form_options(merge: str, angle_sums: bool | None, eliminate: str | None) -> tuple[str, bool, str]:
     """Validate the form options and fill in the defaults that depend on ``merge``."""
     if merge not in _MERGES:
         raise ValueError(f"merge must be one of {_MERGES}, got {merge!r}")
@@ -254,7 +238,7 @@ def _form(merge: str, angle_sums: bool | None, eliminate: str | None) -> tuple[s
     )
 
 
-def _angle_groups(desc: _Description, angle_sums: bool) -> tuple[tuple[int, ...], ...]:
+def _angle_groups(desc: Description, angle_sums: bool) -> tuple[tuple[int, ...], ...]:
     """Joints summed into each trig atom's angle: (i,) alone, or a run of parallel axes
     (the same axis, no fixed rotation between them: their rotations commute)."""
     groups = []
@@ -306,12 +290,12 @@ def derive(
             ``"compact"``, ``"sin"`` otherwise. It changes the monomials, not the span
             of the merged bases.
     """
-    merge, angle_sums, eliminate = _form(merge, angle_sums, eliminate)
+    merge, angle_sums, eliminate = form_options(merge, angle_sums, eliminate)
     from sympy import QQ
     from sympy.polys.rings import ring
 
     t0 = time.perf_counter()
-    desc = chain if isinstance(chain, _Description) else _describe(chain, gravity, structural)
+    desc = chain if isinstance(chain, Description) else describe(chain, gravity, structural)
     n = desc.dof
     angles = _angle_groups(desc, angle_sums)
     params = []
@@ -590,382 +574,3 @@ def _kind(state: tuple, n: int) -> str:
 
 
 # ------------------------------------------------------------------ generated code
-_TEMPLATE = '''"""Generated by felnn.symbolic (version {version}); do not edit. Key {key}."""
-
-import torch
-
-N = {n}
-# Trig atom i is cos / sin of the sum of the joint angles ANGLES[i]; rate atom i the sum
-# of the joint velocities RATES[i].
-ANGLES = {angles}
-RATES = {rates}
-SIZES = {sizes}
-KINDS = {kinds}
-NAMES = {names}
-WEIGHTS = {weights}
-# Monomials as a tree: monomial k (k >= 1) = monomial PARENT[k] * atom ATOM[k]; 0 is 1.
-# Atoms: 0 = one, then cos and sin of ANGLES, RATES, qdd, sig(qd). LEVELS[d] monomials
-# have d factors, so each level is one gather and one product over the level before.
-PARENT = {parent}
-ATOM = {atom}
-LEVELS = {levels}
-# One row per (subsystem, monomial): joint, subsystem index, ratio, monomial.
-TERMS = {terms}
-
-
-def tables(device=None, dtype=torch.float64):
-    """Index tables for ``features``, on a device and dtype."""
-    joint = torch.tensor([t[0] for t in TERMS], device=device)
-    offsets = torch.tensor([0, *SIZES], device=device).cumsum(0)
-    column = offsets[joint] + torch.tensor([t[1] for t in TERMS], device=device)
-    ratio = torch.tensor([t[2] for t in TERMS], dtype=dtype, device=device)
-    mono = torch.tensor([t[3] for t in TERMS], device=device)
-    parent = torch.tensor(PARENT, device=device)
-    atom = torch.tensor(ATOM, device=device)
-    angles = _sums(ANGLES, dtype, device)
-    rates = _sums(RATES, dtype, device)
-    return column, ratio, mono, parent, atom, angles, rates
-
-
-def _sums(groups, dtype, device):
-    """0/1 matrix that sums joint values into the atoms' arguments; None if identity."""
-    if [list(g) for g in groups] == [[i] for i in range(N)]:
-        return None
-    out = torch.zeros(len(groups), N, dtype=dtype, device=device)
-    for r, g in enumerate(groups):
-        out[r, list(g)] = 1.0
-    return out
-
-
-def features(q, qd, qdd, sign_width, tabs):
-    """Subsystem outputs, one (..., SIZES[j]) tensor per joint."""
-    column, ratio, mono, parent, atom, angles, rates = tabs
-    batch = q.shape[:-1]
-    q, qd, qdd = (x.reshape(-1, N).T for x in (q, qd, qdd))
-    phi = q if angles is None else angles @ q
-    rate = qd if rates is None else rates @ qd
-    # Monomials along dim 0, states along dim 1: every gather copies whole rows.
-    atoms = torch.cat(
-        [torch.ones_like(q[:1]), torch.cos(phi), torch.sin(phi), rate, qdd, torch.tanh(qd / sign_width)], dim=0
-    )
-    m = torch.empty(len(PARENT), q.shape[1], dtype=q.dtype, device=q.device)
-    m[0] = 1.0
-    start = 1
-    for count in LEVELS[1:]:
-        stop = start + count
-        torch.mul(m[parent[start:stop]], atoms[atom[start:stop]], out=m[start:stop])
-        start = stop
-    out = torch.zeros(sum(SIZES), q.shape[1], dtype=q.dtype, device=q.device)
-    out.index_add_(0, column, m[mono] * ratio[:, None])
-    return tuple(f.T.reshape(*batch, f.shape[0]) for f in out.split(SIZES, dim=0))
-
-
-def _straight(q, qd, qdd, sign_width):
-    # The same subsystems as straight-line code, one line per monomial: slow eagerly (a
-    # kernel per line), but torch.compile fuses it into one loop over the states.
-{straight}
-
-
-def features_fused(q, qd, qdd, sign_width):
-    """``features`` in the form for torch.compile; (..., N) inputs of any batch shape."""
-    return tuple(torch.stack(cols, -1) for cols in _straight(q, qd, qdd, sign_width))
-
-
-def voltages_fused(q, qd, qdd, sign_width, weights):
-    """V_j = sum_k f_jk w_jk without materializing the subsystems, for torch.compile."""
-    rows = _straight(q, qd, qdd, sign_width)
-    return torch.stack([sum(c * w[k] for k, c in enumerate(cols)) for cols, w in zip(rows, weights)], -1)
-'''
-
-
-def _straight_line(derivation: Derivation, parent: list[int], atom: list[int], terms: list[list]) -> str:
-    """The body of the generated ``_straight``: atoms, monomials, subsystems."""
-    n, T = derivation.n, len(derivation.angles)
-    out = [
-        "    x = q.unbind(-1)",
-        "    v = qd.unbind(-1)",
-        "    a = qdd.unbind(-1)",
-        "    m0 = torch.ones_like(x[0])",
-    ]
-    atoms = [None]
-    for i, g in enumerate(derivation.angles):
-        out.append(f"    phi{i} = " + " + ".join(f"x[{j}]" for j in g))
-    atoms += [f"torch.cos(phi{i})" for i in range(T)] + [f"torch.sin(phi{i})" for i in range(T)]
-    atoms += ["(" + " + ".join(f"v[{j}]" for j in g) + ")" for g in derivation.rates]
-    atoms += [f"a[{i}]" for i in range(n)] + [f"torch.tanh(v[{i}] / sign_width)" for i in range(n)]
-    out += [f"    t{k} = {expr}" for k, expr in enumerate(atoms) if k]
-    for k in range(1, len(parent)):
-        out.append(f"    m{k} = m{parent[k]} * t{atom[k]}" if parent[k] else f"    m{k} = t{atom[k]}")
-    sums: dict[tuple[int, int], list[str]] = {}
-    for j, k, r, mono in terms:
-        m = f"m{mono}"
-        sums.setdefault((j, k), []).append(m if r == 1.0 else f"-{m}" if r == -1.0 else f"{r!r} * {m}")
-    joints = []
-    for j, subs in enumerate(derivation.subsystems):
-        names = []
-        for k in range(len(subs)):
-            out.append(f"    f{j}_{k} = " + " + ".join(sums[(j, k)]))
-            names.append(f"f{j}_{k}")
-        joints.append("(" + ", ".join(names) + ",)")
-    out.append("    return (" + ", ".join(joints) + ",)")
-    return "\n".join(out)
-
-
-def _atom_names(derivation: Derivation) -> list[str]:
-    def joints(a):
-        return "".join(str(j + 1) for j in a)
-
-    trig = [f"{k}{joints(a)}" for k in ("C", "S") for a in derivation.angles]
-    rate = [f"d{joints(a)}" if len(a) == 1 else f"({'+'.join(f'd{j + 1}' for j in a)})" for a in derivation.rates]
-    return trig + rate + [f"{k}{i + 1}" for k in ("dd", "sig") for i in range(derivation.n)]
-
-
-def _monomial_name(exps, names: list[str]) -> str:
-    parts = []
-    for k, e in enumerate(exps):
-        if e:
-            parts.append(names[k] if e == 1 else f"{names[k]}^{e}")
-    return "*".join(parts) or "1"
-
-
-def _render(derivation: Derivation, key: str) -> str:
-    n = derivation.n
-    rows, names, kinds, weights = [], [], [], []
-    atom_names = _atom_names(derivation)
-    for j, subs in enumerate(derivation.subsystems):
-        names.append([])
-        kinds.append([])
-        weights.append([])
-        for k, sub in enumerate(subs):
-            text = []
-            for exps, ratio in sub["terms"]:
-                factors = tuple(1 + a for a, e in enumerate(exps) for _ in range(e))
-                r = Fraction(ratio)
-                rows.append((j, k, float(r), factors))
-                text.append(("" if r == 1 else f"{r}*") + _monomial_name(exps, atom_names))
-            names[j].append(" + ".join(text))
-            kinds[j].append(sub["kind"])
-            weights[j].append(sub["weight"])
-    # Close the monomials under dropping their last factor, then number them by degree.
-    monos = {()}
-    for *_, factors in rows:
-        for d in range(1, len(factors) + 1):
-            monos.add(factors[:d])
-    ordered = sorted(monos, key=lambda f: (len(f), f))
-    index = {f: i for i, f in enumerate(ordered)}
-    parent = [0] + [index[f[:-1]] for f in ordered[1:]]
-    atom = [0] + [f[-1] for f in ordered[1:]]
-    levels = [sum(1 for f in ordered if len(f) == d) for d in range(max(len(f) for f in ordered) + 1)]
-    terms = [[j, k, r, index[f]] for j, k, r, f in rows]
-    sizes = tuple(len(s) for s in derivation.subsystems)
-    return _TEMPLATE.format(
-        version=_GENERATOR_VERSION, key=key, n=n, angles=[list(a) for a in derivation.angles],
-        rates=[list(a) for a in derivation.rates], sizes=sizes, kinds=json.dumps(kinds), names=json.dumps(names),
-        weights=json.dumps(weights), parent=parent, atom=atom, levels=levels, terms=json.dumps(terms),
-        straight=_straight_line(derivation, parent, atom, terms),
-    )  # fmt: skip
-
-
-def _cached_module(folder: Path, stem: str) -> Path | None:
-    """The generated module ``<stem>.<content sha256>.py`` whose bytes match its name.
-
-    A file whose content no longer matches the hash in its name (damaged, or edited by
-    someone else) is never imported: it is removed, with a warning.
-    """
-    for path in sorted(folder.glob(f"{stem}.*.py")):
-        expected = path.name[len(stem) + 1 : -3]
-        if sha256_file(path) == expected:
-            return path
-        warnings.warn(f"generated module {path} does not match its content hash; deriving it again", stacklevel=3)
-        path.unlink(missing_ok=True)
-    return None
-
-
-def _description_key(desc: _Description, form: tuple[str, bool, str]) -> str:
-    text = json.dumps(
-        {**desc.key(), "form": form, "version": _GENERATOR_VERSION, "source": _GENERATOR_SOURCE}, sort_keys=True
-    )
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-class SymbolicBasis:
-    """The generated basis: ``basis(q, qd, qdd)`` -> one (..., sizes[j]) tensor per joint.
-
-    Attributes:
-        sizes: Subsystems per joint.
-        names: Readable formula of each subsystem, per joint (C2 = cos q2, S2 = sin q2,
-            C23 = cos(q2 + q3) with ``angle_sums``, d2 = qd2, dd2 = qdd2,
-            sig2 = tanh(qd2 / sign_width)).
-        kinds: The kind of each subsystem, per joint (:data:`KINDS`).
-        weight_forms: The weight of each subsystem as a linear form in the physical
-            parameters (name -> coefficient), before division by the motor gain.
-        path: The generated module on disk.
-        seconds: Time the derivation took (0 when loaded from the cache).
-    """
-
-    def __init__(self, module, path: Path, sign_width: float, seconds: float) -> None:
-        self._module = module
-        self.path = path
-        self.sign_width = sign_width
-        self.seconds = seconds
-        self.sizes = tuple(module.SIZES)
-        self.names = tuple(tuple(x) for x in module.NAMES)
-        self.kinds = tuple(tuple(x) for x in module.KINDS)
-        self.weight_forms = tuple(tuple(x) for x in module.WEIGHTS)
-        self._tables: dict = {}
-        self._compiled: dict = {}
-        #: States per evaluation chunk on large batches.
-        self.chunk = 1024
-
-    @property
-    def n_joints(self) -> int:
-        return len(self.sizes)
-
-    def counts(self) -> dict:
-        """Subsystems per joint and per kind."""
-        per_kind = {k: sum(row.count(k) for row in self.kinds) for k in KINDS}
-        return {"total": sum(self.sizes), "per_joint": list(self.sizes), "per_kind": per_kind}
-
-    def __call__(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        n = self.n_joints
-        q, qd, qdd = self._checked(q, qd, qdd)
-        key = (q.device, q.dtype)
-        if key not in self._tables:
-            self._tables[key] = self._module.tables(q.device, q.dtype)
-        tabs, width = self._tables[key], self.sign_width
-        batch = q.shape[:-1]
-        flat = [x.reshape(-1, n) for x in (q, qd, qdd)]
-        if flat[0].shape[0] <= self.chunk:
-            return self._module.features(q, qd, qdd, width, tabs)
-        # The monomial buffer is (monomials x states): chunks keep it in cache.
-        parts = [
-            self._module.features(*(x[k : k + self.chunk] for x in flat), width, tabs)
-            for k in range(0, flat[0].shape[0], self.chunk)
-        ]
-        return tuple(torch.cat(cols, 0).reshape(*batch, -1) for cols in zip(*parts, strict=True))
-
-    def _checked(self, q, qd, qdd):
-        n = self.n_joints
-        for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
-            if x.shape[-1:] != (n,):
-                raise ValueError(f"{name} must have shape (..., {n}), got {tuple(x.shape)}")
-        return torch.broadcast_tensors(q, qd, qdd)
-
-    def _compiled_fn(self, name: str):
-        """``torch.compile`` of one of the generated module's fused functions, made once."""
-        if name not in self._compiled:
-            self._compiled[name] = torch.compile(getattr(self._module, name), dynamic=True)
-        return self._compiled[name]
-
-    def compiled_features(self):
-        """The basis as one fused kernel: ``torch.compile`` of the generated straight-line
-        form. Same signature and outputs as calling the basis (to rounding); about 3x
-        faster on large CPU batches, but the first call per dtype and device compiles
-        (about a minute for the 6-DOF arm on 2 cores; needs a C++ compiler on CPU).
-        """
-        fn = self._compiled_fn("features_fused")
-
-        def features(q, qd, qdd):
-            return fn(*self._checked(q, qd, qdd), self.sign_width)
-
-        return features
-
-    def compiled_voltages(self):
-        """``V(q, qd, qdd, weights)`` -> (..., n): sum_k f_jk w_jk fused into one kernel
-        without materializing the subsystems (the model's forward pass, for a benchmark
-        or a controller with fixed weights). Compiles on first use, as
-        :meth:`compiled_features`."""
-        fn = self._compiled_fn("voltages_fused")
-        shapes = [(s,) for s in self.sizes]
-
-        def voltages(q, qd, qdd, weights):
-            if [tuple(w.shape) for w in weights] != shapes:
-                raise ValueError(f"weights must have shapes {shapes}")
-            return fn(*self._checked(q, qd, qdd), self.sign_width, list(weights))
-
-        return voltages
-
-    def true_weights(self, chain, motors, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, ...]:
-        """Weights (V per unit subsystem) for an arm and its motors.
-
-        Args:
-            chain: The arm's inertial description: a :class:`felnn.plant.chain.Chain` or
-                an :class:`~felnn.plant.arm.ArmModel` (``plant.chain`` either way).
-            motors: Per joint, anything with ``armature``, ``viscous``, ``coulomb`` and
-                ``gain`` (:class:`felnn.MotorParams`, ``JointMotor``).
-            dtype: Of the result.
-        """
-        values = {}
-        for i, p in enumerate(_link_parameters(chain)):
-            values.update({f"{k}{i + 1}": v for k, v in p.items()})
-        for i, m in enumerate(motors):
-            values.update({f"A{i + 1}": m.armature, f"B{i + 1}": m.viscous, f"Fc{i + 1}": m.coulomb})
-        out = []
-        for j, forms in enumerate(self.weight_forms):
-            gain = motors[j].gain
-            out.append(
-                torch.tensor(
-                    [sum(float(Fraction(c)) * values[k] for k, c in form.items()) / gain for form in forms], dtype=dtype
-                )
-            )
-        return tuple(out)
-
-    def __repr__(self) -> str:
-        return f"SymbolicBasis(sizes={self.sizes}, path={str(self.path)!r})"
-
-
-def symbolic_basis(
-    chain,
-    *,
-    gravity: float | None = None,
-    structural: bool | None = None,
-    merge: str = "compact",
-    angle_sums: bool | None = None,
-    eliminate: str | None = None,
-    sign_width: float = 0.05,
-    cache_dir: str | Path | None = None,
-    regenerate: bool = False,
-) -> SymbolicBasis:
-    """Derive (or load from the cache) the subsystem basis of ``chain``.
-
-    Args:
-        chain: A :class:`felnn.plant.chain.Chain`, any arm's
-            :class:`felnn.kinematics.Kinematics`, an :class:`~felnn.plant.arm.ArmModel`,
-            or a plant holding one (:class:`felnn.PumaPlant`, :class:`felnn.ArmPlant`);
-            see :func:`derive`.
-        gravity: Gravitational acceleration along -z (m/s^2); default the Kinematics'
-            own, or 9.81.
-        structural: Treat parameters that are exactly zero in ``chain`` as zero
-            (default True for a Chain, False, the only choice, for the others).
-        merge: ``"compact"`` (the paper's form; Table 1 on the 3-DOF PUMA), ``"kind"``,
-            ``"all"`` or ``"none"`` (see :func:`derive`).
-        angle_sums: Trig atoms of parallel joints in absolute angles, C23 = cos(q2 + q3)
-            (default: True for ``"compact"``; see :func:`derive`).
-        eliminate: ``"sin"`` or ``"cos"``, the square the trig reduction removes
-            (default: ``"cos"`` for ``"compact"``, else ``"sin"``; see :func:`derive`).
-        sign_width: Width of the smooth Coulomb sign (rad/s).
-        cache_dir: Where generated modules live; default the per-user cache
-            (``$FELNN_CACHE``, else ``~/.cache/felnn``; see :func:`felnn.storage.cache_dir`).
-            Each module is named by the hash of its content and checked against it
-            before it is imported.
-        regenerate: Derive again even if a cached module exists.
-    """
-    if not sign_width > 0:
-        raise ValueError(f"sign_width must be positive, got {sign_width!r}")
-    desc = _describe(chain, gravity, structural)
-    form = _form(merge, angle_sums, eliminate)
-    key = _description_key(desc, form)
-    folder = Path(cache_dir) if cache_dir is not None else storage.cache_dir("basis")
-    folder.mkdir(parents=True, exist_ok=True)
-    stem = f"basis_{desc.dof}dof_{key}"
-    path = None if regenerate else _cached_module(folder, stem)
-    seconds = 0.0
-    if path is None:
-        derivation = derive(desc, None, None, *form)
-        seconds = derivation.seconds
-        text = _render(derivation, key).encode("utf-8")
-        path = storage.atomic_write_bytes(folder / f"{stem}.{hashlib.sha256(text).hexdigest()}.py", text)
-    spec = importlib.util.spec_from_file_location(f"felnn_generated_{key}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return SymbolicBasis(module, path, sign_width, seconds)
