@@ -18,7 +18,7 @@ from pathlib import Path
 import felnn
 from felnn.builders import make_plant, make_trajectory
 from felnn.experiments import evaluate
-from felnn.figures import _save, plt
+from felnn.figures import plt, save_figure
 from felnn.storage import atomic_write_json, atomic_write_text
 
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -92,4 +92,4 @@ for ax, robot in zip(axes[0], robots):
     ax.set_ylabel("MSE / PD alone")
     ax.set_title(f"{Path(robot).stem}: RLS, per joint")
     ax.legend(fontsize=7, ncol=2)
-_save(fig, out / "arm_learning.png")
+save_figure(fig, out / "arm_learning.png")

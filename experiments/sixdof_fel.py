@@ -28,7 +28,7 @@ import torch
 
 import felnn
 from felnn.experiments import ExperimentConfig
-from felnn.figures import _save, plt
+from felnn.figures import plt, save_figure
 from felnn.plant import symbolic_true_weights
 from felnn.plant.chain import puma260_chain
 from felnn.storage import atomic_write_json, atomic_write_text
@@ -119,7 +119,7 @@ ax.set_xlabel(f"repetition ({len(train) * train.dt:g} s each)")
 ax.set_ylabel("MSE / PD alone, mean over the 6 joints")
 ax.set_title(f"6-DOF FEL, {sum(basis.sizes)} generated subsystems")
 ax.legend()
-_save(fig, out / "sixdof_learning.png")
+save_figure(fig, out / "sixdof_learning.png")
 atomic_write_json(out / "results.json", results)
 
 lines = ["| joint | PD MSE (rad²) | " + " | ".join(f"{r}: MSE after / ratio | {r}: test ratio" for r in results["rules"]) + " |",

@@ -12,7 +12,7 @@ finishes, so an interrupted ablation resumes where it stopped. A job:
    training speed;
 4. attaches the payload and trains ``payload_repetitions`` more, to measure recovery.
 
-:func:`summarize` turns the jobs into ``table.md``, ``rules.md``,
+:func:`felnn.ablation_report.summarize` turns the jobs into ``table.md``, ``rules.md``,
 ``generalization.md``, ``results.json`` and the plots.
 """
 
@@ -32,18 +32,23 @@ from pathlib import Path
 
 import torch
 
+from felnn.ablation_report import summarize
 from felnn.baselines import ComputedTorque, direct_inverse_learning
+from felnn.builders import make_learning_rule, make_model_for
+from felnn.config import PRESETS, ExperimentConfig
 from felnn.control import PDController
-from felnn.experiments import ExperimentConfig, evaluate, make_learning_rule, make_model_for
+from felnn.experiments import evaluate
 from felnn.learning import run
 from felnn.models import BasisInverseDynamics
-from felnn.storage import RunLock, atomic_write_json, atomic_write_text, finite_json
+from felnn.plant.puma import PAPER_PAYLOAD
+from felnn.reports import RECOVERY_FACTOR, first_at_or_below, relative_weight_error
+from felnn.storage import RunLock, atomic_write_json, finite_json
 from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
 
 __all__ = ["CONDITIONS", "LEARNERS", "AblationConfig", "run_ablation", "run_job", "summarize"]
 
-#: Feedback gains of the paper's Exp II and Exp III (V/rad, V s/rad).
-CONDITIONS = {"exp2": (60.0, 1.2), "exp3": (20.0, 0.4)}
+#: Feedback gains of the paper's Exp II and Exp III (V/rad, V s/rad): their presets'.
+CONDITIONS = {name: (PRESETS[name]["kp"], PRESETS[name]["kd"]) for name in ("exp2", "exp3")}
 
 #: Learner name -> ExperimentConfig overrides (``None``: a baseline with its own loop).
 LEARNERS: dict[str, dict | None] = {
@@ -57,9 +62,6 @@ LEARNERS: dict[str, dict | None] = {
     "mlp": {"model": "mlp", "rule": "paper"},
     "mlp_adam": {"model": "mlp", "rule": "adam"},
 }
-
-#: Joint-2 MSE within this factor of the pre-payload value counts as recovered.
-RECOVERY_FACTOR = 1.1
 
 
 @dataclass
@@ -87,7 +89,7 @@ class AblationConfig:
     seeds: int = 5
     repetitions: int = 300
     payload_repetitions: int = 50
-    payload_mass: float = 0.315
+    payload_mass: float = PAPER_PAYLOAD
     perturbation: float = 0.05
     generalization_trajectories: int = 4
     speeds: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -168,9 +170,10 @@ def _generalization_family(config: AblationConfig, seed: int, rms: list[float], 
     return family
 
 
-def _first_at_or_below(values: list[float], threshold: float) -> int | None:
+def _reps_until(values: list[float], threshold: float) -> int | None:
     """1-based count of repetitions until the value first reaches the threshold."""
-    return next((i + 1 for i, v in enumerate(values) if v <= threshold), None)
+    i = first_at_or_below(values, threshold)
+    return None if i is None else i + 1
 
 
 def _mean_joints(row) -> float:
@@ -234,8 +237,8 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
         "pd_train_mse": pd_train, "pd_test_mse": pd_test,
         "curve": curve,
         "train_rel": curve[-1],
-        "reps_to_10x": _first_at_or_below(curve, 0.1) if learner != "pd" else None,
-        "reps_to_100x": _first_at_or_below(curve, 0.01) if learner != "pd" else None,
+        "reps_to_10x": _reps_until(curve, 0.1) if learner != "pd" else None,
+        "reps_to_100x": _reps_until(curve, 0.01) if learner != "pd" else None,
         "ms_ff": _mean_joints(history.ms_ff[-1]), "ms_fb": _mean_joints(history.ms_fb[-1]),
         "ms_total": _mean_joints(history.ms_total[-1]),
     }  # fmt: skip
@@ -247,9 +250,7 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
         }
         if isinstance(model, BasisInverseDynamics):
             truth = plant.true_weights()
-            result["weight_rel_error"] = [
-                ((w.detach() - t).norm() / t.norm()).item() for w, t in zip(model.weights, truth, strict=True)
-            ]
+            result["weight_rel_error"] = relative_weight_error(model, truth)
         # The payload: learners keep learning; the baselines keep what they have.
         before = history.mse[-1, 1].item()
         plant.attach_payload(config.payload_mass)
@@ -260,8 +261,8 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
         result["payload_curve"] = [v / pd_train[1] for v in post]
         result["payload_spike"] = post[0] / before
         # PD and computed torque run one repetition with the payload: they cannot adapt.
-        result["payload_recovery"] = _first_at_or_below(post, RECOVERY_FACTOR * before) if n_after > 1 else None
-        result["payload_recovery_2x"] = _first_at_or_below(post, 2.0 * before) if n_after > 1 else None
+        result["payload_recovery"] = _reps_until(post, RECOVERY_FACTOR * before) if n_after > 1 else None
+        result["payload_recovery_2x"] = _reps_until(post, 2.0 * before) if n_after > 1 else None
         result["adapts"] = n_after > 1
         result["stopped"] = after.stopped
     plant.close()
@@ -394,171 +395,3 @@ def _run_ablation(config: AblationConfig, use_cache: bool, progress: bool) -> di
     summary["jobs_run"], summary["jobs_reused"] = len(todo), reused
     atomic_write_json(Path(config.logdir) / "results.json", summary)
     return summary
-
-
-# ---------------------------------------------------------------------- summary
-def _stats(values) -> dict:
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    n = len(vals)
-    mean = sum(vals) / n if n else None
-    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else (0.0 if n else None)
-    return {"mean": mean, "sd": sd, "min": min(vals) if n else None, "max": max(vals) if n else None, "n": n,
-            "of": len(list(values))}  # fmt: skip
-
-
-def _fmt(stat: dict, digits: int = 3, integer: bool = False) -> str:
-    if stat["mean"] is None:
-        return "never"
-    text = f"{stat['mean']:.1f} ± {stat['sd']:.1f}" if integer else f"{stat['mean']:.{digits}g} ± {stat['sd']:.2g}"
-    if stat["n"] < stat["of"]:
-        text += f" ({stat['n']}/{stat['of']})"
-    return text
-
-
-def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
-    """Mean ± sd over seeds per (learner, condition), as tables, JSON and plots."""
-    rows = []
-    for condition in config.conditions:
-        for learner in config.learners:
-            mine = [j for j in jobs if j["learner"] == learner and j["condition"] == condition]
-            row = {"learner": learner, "condition": condition, "seeds": len(mine),
-                   "stopped": [j["stopped"] for j in mine if j["stopped"]]}  # fmt: skip
-            for key in ("train_rel", "test_rel", "reps_to_10x", "reps_to_100x", "payload_recovery",
-                        "payload_recovery_2x", "payload_spike", "ms_ff", "ms_fb", "ms_total"):  # fmt: skip
-                row[key] = _stats([j.get(key) for j in mine])
-            if all("weight_rel_error" in j for j in mine) and mine:
-                row["weight_rel_error"] = _stats([sum(j["weight_rel_error"]) / 3 for j in mine])
-            row["generalization"] = {
-                str(s): _stats([sum(j["generalization"][str(s)]) / len(j["generalization"][str(s)])
-                                for j in mine if "generalization" in j])
-                for s in config.speeds
-            }  # fmt: skip
-            row["curves"] = [j["curve"] for j in mine]
-            row["payload_curves"] = [j.get("payload_curve", []) for j in mine]
-            row["mode_switch"] = mine[0]["mode_switch"] if mine else None
-            row["adapts"] = any(j.get("adapts", False) for j in mine)
-            rows.append(row)
-    out = Path(config.logdir)
-    tables = {
-        "table.md": _main_table(rows),
-        "rules.md": _rules_table(rows),
-        "generalization.md": _gen_table(config, rows),
-    }
-    for name, text in tables.items():
-        atomic_write_text(out / name, text)
-    figures = _plots(config, rows, out)
-    return {"config": asdict(config), "rows": rows, "tables": list(tables), "figures": figures}
-
-
-def _main_table(rows: list[dict]) -> str:
-    lines = [
-        "| condition | learner | train MSE / PD | test MSE / PD | reps to 10x | payload: reps to 2x / to 1.1x "
-        "| ms V_i (V²) | ms V_f (V²) | ms V (V²) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        recovery = (
-            f"{_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)}"
-            if r["adapts"]
-            else "n/a (fixed)"
-        )
-        lines.append(
-            f"| {r['condition']} | {r['learner']} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
-            f"| {_fmt(r['reps_to_10x'], integer=True)} | {recovery} "
-            f"| {_fmt(r['ms_ff'])} | {_fmt(r['ms_fb'])} | {_fmt(r['ms_total'])} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def _rules_table(rows: list[dict]) -> str:
-    lines = [
-        "| condition | rule | reps to 10x | reps to 100x | final MSE / PD | test MSE / PD "
-        "| payload: reps to 2x / to 1.1x | weight error |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        if "weight_rel_error" not in r or r["learner"] == "direct_inverse":
-            continue
-        rule = {"basis": "paper (Table 2)"}.get(r["learner"], r["learner"].removeprefix("basis_"))
-        lines.append(
-            f"| {r['condition']} | {rule} | {_fmt(r['reps_to_10x'], integer=True)} "
-            f"| {_fmt(r['reps_to_100x'], integer=True)} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
-            f"| {_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)} "
-            f"| {_fmt(r['weight_rel_error'])} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
-    head = " | ".join(f"{s:g}x speed" for s in config.speeds)
-    lines = [f"| condition | learner | {head} |", "|---|---|" + "---|" * len(config.speeds)]
-    for r in rows:
-        cells = " | ".join(_fmt(r["generalization"][str(s)]) for s in config.speeds)
-        lines.append(f"| {r['condition']} | {r['learner']} | {cells} |")
-    return "\n".join(lines) + "\n"
-
-
-def _plots(config: AblationConfig, rows: list[dict], out: Path) -> list[str]:
-    from felnn.figures import _save, plt
-
-    names = []
-    for name, draw in (("learning_curves.png", _curve_panel), ("generalization.png", _generalization_panel)):
-        n = len(config.conditions)
-        fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.2), squeeze=False)
-        for ax, condition in zip(axes[0], config.conditions, strict=True):
-            draw(ax, config, [r for r in rows if r["condition"] == condition], condition)
-            ax.set_yscale("log")
-        axes[0][0].legend(fontsize=7, ncol=2)
-        _save(fig, out / name)
-        names.append(name)
-    return names
-
-
-def _curve_panel(ax, config: AblationConfig, rows: list[dict], condition: str) -> None:
-    phases = (
-        ("curves", 1, config.repetitions),
-        ("payload_curves", config.repetitions + 1, config.repetitions + config.payload_repetitions),
-    )
-    for r in rows:
-        color = None
-        for phase, start, end in phases:
-            curves = [c for c in r[phase] if c]
-            if not curves:
-                continue
-            length = min(len(c) for c in curves)
-            stacked = torch.tensor([c[:length] for c in curves])
-            mean, low, high = stacked.mean(0), stacked.min(0).values, stacked.max(0).values
-            style = "-" if r["adapts"] else ":"
-            if length < end - start + 1:
-                # A fixed controller repeats itself: its last repetition, drawn flat.
-                pad = end - start + 1 - length
-                mean, low, high = (torch.cat([x, x[-1:].expand(pad)]) for x in (mean, low, high))
-                style = ":"
-            x = range(start, end + 1)
-            (line,) = ax.plot(x, mean, style, color=color, label=r["learner"] if phase == "curves" else None)
-            color = line.get_color()
-            ax.fill_between(x, low, high, color=color, alpha=0.2)
-    switch = next((r["mode_switch"] for r in rows if r["mode_switch"]), None)
-    if switch:
-        ax.axvline(switch + 0.5, color="0.5", lw=0.8, ls=":")
-        ax.text(switch + 0.5, 0.3, " direct inverse: control mode", fontsize=7, va="top", color="0.4")
-    ax.axvline(config.repetitions + 0.5, color="k", lw=0.8, ls="--")
-    ax.text(config.repetitions + 0.5, 1.0, " payload", fontsize=8, va="top")
-    ax.set_xlabel("repetition (6 s each)")
-    ax.set_ylabel("joint-2 MSE / PD alone")
-    ax.set_title(f"{condition}: learning curves (mean, min-max over seeds)")
-
-
-def _generalization_panel(ax, config: AblationConfig, rows: list[dict], condition: str) -> None:
-    for r in rows:
-        stats = [r["generalization"][str(s)] for s in config.speeds]
-        if r["learner"] == "pd" or any(s["mean"] is None for s in stats):
-            continue
-        mean = [s["mean"] for s in stats]
-        yerr = [[m - s["min"] for m, s in zip(mean, stats, strict=True)],
-                [s["max"] - m for m, s in zip(mean, stats, strict=True)]]  # fmt: skip
-        ax.errorbar(config.speeds, mean, yerr=yerr, marker="o", capsize=3, label=r["learner"])
-    ax.axhline(1.0, color="k", lw=0.8, ls=":")
-    ax.set_xlabel("speed / training speed")
-    ax.set_ylabel("joint-2 MSE / PD alone (unseen trajectories)")
-    ax.set_title(f"{condition}: unseen trajectories (mean over seeds, min-max bars)")

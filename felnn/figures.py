@@ -12,11 +12,14 @@ import matplotlib.pyplot as plt
 
 from felnn.storage import atomic_savefig
 
-__all__ = ["add_to_writer", "experiment_figures", "fig7", "trajectory_figure"]
+__all__ = ["add_to_writer", "experiment_figures", "fig7", "plt", "save_figure", "trajectory_figure"]
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+def save_figure(fig, path: Path, layout: bool = True) -> Path:
+    """Lay out (unless ``layout=False``: the caller did), write atomically as PNG
+    (110 dpi) and close a figure; returns ``path``."""
+    if layout:
+        fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
     return path
@@ -41,7 +44,7 @@ def trajectory_figure(
     axes[0].set_ylabel("angle (rad)")
     axes[0].legend(fontsize=8)
     fig.suptitle(title + "  (chain: desired, solid: realized)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _voltage_figure(before: dict, after: dict, joint: int, path: Path) -> Path:
@@ -56,7 +59,7 @@ def _voltage_figure(before: dict, after: dict, joint: int, path: Path) -> Path:
         axes[0, col].set_title(label + " learning")
         axes[2, col].set_xlabel("time (s)")
     fig.suptitle(f"Fig. 9: voltages of motor {joint + 1}")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _mse_figure(results: dict, path: Path, payload_at=None) -> Path:
@@ -70,7 +73,7 @@ def _mse_figure(results: dict, path: Path, payload_at=None) -> Path:
     ax.set_xlabel("learning time (min)")
     ax.set_ylabel("joint-2 MSE (rad$^2$)")
     ax.set_title(f"{results['config']['name']}: joint-2 mean square error")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _fig11(results: dict, history, path: Path) -> Path:
@@ -90,7 +93,7 @@ def _fig11(results: dict, history, path: Path) -> Path:
     for ax in axes:
         ax.axvline(6.0 * at / 60.0, color="r", ls="--")
     axes[0].set_title("Fig. 11: payload attached at the dashed line")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _fig12(results: dict, path: Path) -> Path:
@@ -109,10 +112,13 @@ def _fig12(results: dict, path: Path) -> Path:
         vals = [*contrib, fb]
         total = sum(vals)
         axes[1].bar(range(1, len(vals) + 1), [100 * v / total for v in vals])
-        axes[1].set_xticks(range(1, len(vals) + 1), [str(k) for k in range(1, len(contrib) + 1)] + ["fb"], fontsize=7)
+        names = [w["name"] for w in results.get("weights", []) if w["joint"] == 1]
+        if len(names) != len(contrib):
+            names = [str(k) for k in range(1, len(contrib) + 1)]
+        axes[1].set_xticks(range(1, len(vals) + 1), [*names, "feedback"], fontsize=6, rotation=90)
         axes[1].set_ylabel("% of total (mean |w f|)")
-        axes[1].set_title("(b) contribution of the 17 subsystems, motor 1")
-    return _save(fig, path)
+        axes[1].set_title(f"(b) contribution of the {len(contrib)} subsystems, motor 1")
+    return save_figure(fig, path)
 
 
 def fig7(results_exp1: dict, results_exp2: dict, path: Path) -> Path:
@@ -125,7 +131,7 @@ def fig7(results_exp1: dict, results_exp2: dict, path: Path) -> Path:
     ax.set_ylabel("joint-2 MSE (rad$^2$)")
     ax.legend()
     ax.set_title("Fig. 7")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def experiment_figures(config, history, results: dict, test_traces: dict | None) -> list[Path]:
