@@ -21,6 +21,7 @@ from pathlib import Path
 
 # The config is harness-side: it may know the plant's limits (the learner may not).
 from felnn.control import MAX_GAIN
+from felnn.plant.puma import PAPER_PAYLOAD
 from felnn.plant.voltage_arm import MAX_PAYLOAD, physics_substeps
 from felnn.trajectory import PATTERN_PERIOD as ARM_PATTERN_PERIOD
 
@@ -222,7 +223,7 @@ class ExperimentConfig:
     tau: float | str | list = 1000.0
     repetitions: int = 300
     payload_at: int | None = None
-    payload_mass: float = 0.315
+    payload_mass: float = PAPER_PAYLOAD
     model: str = "basis"
     mlp_hidden: int = 64
     mlp_tau: float = 10.0

@@ -251,16 +251,6 @@ class FELController:
         """
         return self.delayed(self.feedback.compute(q_d, qd_d, q_measured, qd_measured))
 
-    def __call__(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor, q_measured: torch.Tensor):
-        """Returns (V, V_i, V_f), each float64 of shape (n,), for one sample (n,)."""
-        v_fb = torch.tensor(self.feedback_voltage(q_d.tolist(), qd_d.tolist(), q_measured.tolist()))
-        if self.model is None:
-            v_i = torch.zeros_like(v_fb)
-        else:
-            with torch.no_grad():
-                v_i = self.model(q_d, qd_d, qdd_d).to(torch.float64)
-        return v_i + v_fb, v_i, v_fb
-
     def state_dict(self) -> dict:
         return {"feedback": self.feedback.state_dict(), "queue": [list(v) for v in self._queue]}
 

@@ -21,6 +21,7 @@ import math
 
 import torch
 
+from felnn.features import DEFAULT_SIGN_WIDTH
 from felnn.kinematics import Kinematics, forward_pass, skew, to_child
 
 __all__ = ["LINK_PARAMETERS", "MOTOR_PARAMETERS", "RegressorBasis", "joint_torque_regressor", "regressor_basis"]
@@ -152,7 +153,7 @@ class RegressorBasis:
         kinematics: Kinematics,
         *,
         friction: bool = True,
-        sign_width: float = 0.05,
+        sign_width: float = DEFAULT_SIGN_WIDTH,
         reduce: bool = False,
         limits=None,
         samples: int = 256,
@@ -331,12 +332,12 @@ def regressor_basis(arm, *, reduce: bool = True, friction: bool = True, sign_wid
         arm: The arm.
         reduce: Keep only identifiable (base) parameter combinations per joint.
         friction: Include the motor columns (A, B, Fc).
-        sign_width: Width of the smooth Coulomb sign (rad/s); default the plant's, else 0.05.
+        sign_width: Width of the smooth Coulomb sign (rad/s); default the plant's, else :data:`felnn.features.DEFAULT_SIGN_WIDTH`.
         **kwargs: Passed to :class:`RegressorBasis` (``limits``, ``samples``, ``tolerance``).
     """
     kin = arm if isinstance(arm, Kinematics) else arm.kinematics()
     if sign_width is None:
-        sign_width = getattr(arm, "coulomb_width", 0.05)
+        sign_width = getattr(arm, "coulomb_width", DEFAULT_SIGN_WIDTH)
     if "limits" not in kwargs and hasattr(arm, "limits"):
         kwargs["limits"] = arm.limits
     return RegressorBasis(kin, reduce=reduce, friction=friction, sign_width=sign_width, **kwargs)

@@ -156,31 +156,84 @@ def test_model_table():
         felnn.make_model("cnn")
 
 
-@pytest.mark.parametrize(
-    "module",
-    [
-        "features",
-        "models",
-        "optim",
-        "control",
-        "learning",
-        "trajectory",
-        "symbolic",
-        "storage",
-        "kinematics",
-        "regressor",
-    ],
-)
-def test_learner_modules_never_import_the_plant(module):
-    """The learner sees only the desired trajectory, measurements and V_f."""
-    import ast
+#: The harness: the only modules besides the plant package that may touch the plant
+#: (they build it, run baselines that read its truth, and report). Every other module
+#: of felnn, present or future, is on the learner side and is checked.
+HARNESS = {"felnn", "felnn.__main__", "felnn.cli", "felnn.config", "felnn.builders", "felnn.experiments",
+           "felnn.checkpointing", "felnn.reports", "felnn.ablation", "felnn.ablation_report", "felnn.baselines",
+           "felnn.figures"}  # fmt: skip
+FORBIDDEN = ("felnn.plant", "pybullet", "pybullet_data", "pybullet_utils", "pinocchio", "yourdfpy")
+
+
+def _felnn_modules() -> dict:
     from pathlib import Path
 
-    source = (Path(felnn.__file__).parent / f"{module}.py").read_text()
-    imported = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.ImportFrom) and node.module:
-            imported.add(node.module)
-        elif isinstance(node, ast.Import):
-            imported |= {a.name for a in node.names}
-    assert not {m for m in imported if m.startswith("felnn.plant") or m == "pybullet"}, imported
+    root = Path(felnn.__file__).parent
+    out = {}
+    for path in root.rglob("*.py"):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        out[name] = path
+    return out
+
+
+def _imports_of(path) -> set[str]:
+    """Every module a file imports, at any depth of its code (function-level and
+    TYPE_CHECKING imports included): ``from felnn import x`` counts as felnn.x."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+            found |= {f"{node.module}.{a.name}" for a in node.names}
+    return found
+
+
+def _closure(start: str, modules: dict) -> set[str]:
+    """``start`` and everything it reaches through imports, packages' __init__ included
+    (importing a.b.c runs a and a.b); the lazy root ``felnn`` package is not followed."""
+    seen, todo = set(), [start]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name not in modules or name == "felnn":
+            continue
+        for imp in _imports_of(modules[name]):
+            parts = imp.split(".")
+            todo += [".".join(parts[:k]) for k in range(1, len(parts) + 1)]
+    return seen
+
+
+def test_learner_side_never_reaches_the_plant_through_the_import_graph():
+    """The learner sees only the desired trajectory, measurements and V_f: no module
+    outside the harness reaches the plant, directly or through another module."""
+    modules = _felnn_modules()
+    learner = sorted(m for m in modules if m not in HARNESS and not m.startswith("felnn.plant"))
+    assert {"felnn.learning", "felnn.models", "felnn.optim", "felnn.control", "felnn.regressor",
+            "felnn.kinematics", "felnn.symbolic.basis", "felnn.trajectory"} <= set(learner)  # fmt: skip
+    for name in learner:
+        reached = _closure(name, modules)
+        bad = sorted(m for m in reached if m.startswith(FORBIDDEN))
+        assert not bad, f"{name} reaches {bad}"
+    # The walk does find the plant where it is imported, even only inside a function.
+    assert "felnn.plant.puma" in _closure("felnn.builders", modules)
+
+
+def test_importing_the_learner_side_loads_no_plant_module():
+    """The same at run time, in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    modules = _felnn_modules()
+    learner = sorted(m for m in modules if m not in HARNESS and not m.startswith("felnn.plant"))
+    code = (
+        f"import importlib, sys\nfor m in {learner!r}: importlib.import_module(m)\n"
+        f"print(sorted(m for m in sys.modules if m.startswith({FORBIDDEN!r})))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out

@@ -106,3 +106,31 @@ def test_calibration_pd_only_leaves_something_to_learn():
     tr = soft.traces[0]
     qd2, q2 = tr["q_desired"][:, 1], tr["q"][:, 1]
     assert (q2.max() > qd2.max()) or (q2.min() < qd2.min())
+
+
+def test_feedback_delay_holds_back_the_feedback_voltage_by_whole_periods(plant):
+    """delay_steps=d: the V_f that reaches the motor (and teaches the model) at period k
+    is the PD output of period k - d, and zero for the first d periods."""
+    from felnn import FELController
+
+    delayed, direct = PDController(60.0, 1.2), PDController(60.0, 1.2)
+    ctrl = FELController(None, delayed, delay_steps=3)
+    ctrl.reset([0.0] * 3)
+    direct.reset([0.0] * 3)
+    q_des = [[0.1 * k, -0.05 * k, 0.02 * k] for k in range(8)]
+    out = [ctrl.feedback_voltage(q, [0.0] * 3, [0.0] * 3) for q in q_des]
+    ref = [direct.compute(q, [0.0] * 3, [0.0] * 3) for q in q_des]
+    assert out[:3] == [[0.0] * 3] * 3 and out[3:] == ref[:5]
+    # In the loop: the applied V_f starts with d zero periods, and a checkpointed
+    # delay line continues exactly.
+    traj = felnn.training_pattern()
+    pd = PDController(60.0, 1.2)
+    h = felnn.run(plant, None, pd, traj, 1, controller=FELController(None, pd, 2), keep_traces=(0,))
+    assert torch.equal(h.traces[0]["v_fb"][:2], torch.zeros(2, 3, dtype=torch.float64))
+    assert not torch.equal(h.traces[0]["v_fb"][2], torch.zeros(3, dtype=torch.float64))
+    state = ctrl.state_dict()
+    again = FELController(None, PDController(60.0, 1.2), delay_steps=3)
+    again.load_state_dict(state)
+    assert again.feedback_voltage([0.3] * 3, [0.0] * 3, [0.0] * 3) == ctrl.feedback_voltage(
+        [0.3] * 3, [0.0] * 3, [0.0] * 3
+    )

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from scipy.linalg.lapack import dposv as _dposv
 
+from felnn.features import DEFAULT_SIGN_WIDTH
 from felnn.plant.arm import ArmModel, load_urdf
 from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.bullet import BulletSim
@@ -145,7 +146,7 @@ class ArmPlant(VoltageArm):
         control_dt: float = 1e-2,
         encoder_resolution: float | None = None,
         gravity: float = 9.81,
-        coulomb_width: float = 0.05,
+        coulomb_width: float = DEFAULT_SIGN_WIDTH,
     ) -> None:
         nominal = urdf if isinstance(urdf, ArmModel) else load_urdf(urdf, end_link, gravity=gravity)
         physics_dt = _positive_number("physics_dt", physics_dt)

@@ -19,6 +19,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from felnn.features import DEFAULT_SIGN_WIDTH
+
 __all__ = ["LinkParams", "MotorParams", "Puma260Params"]
 
 _IN = 0.0254  # m per inch
@@ -229,7 +231,7 @@ class Puma260Params:
         (-math.radians(120.0), math.radians(120.0)),
         (-math.radians(150.0), math.radians(150.0)),
     )
-    coulomb_width: float = 0.05
+    coulomb_width: float = DEFAULT_SIGN_WIDTH
     gravity: float = 9.81
     joint_limits: tuple[tuple[float, float], ...] = (
         (-math.radians(150.0), math.radians(150.0)),
@@ -250,10 +252,6 @@ class Puma260Params:
             raise ValueError(f"motors must hold 3 MotorParams, got {len(self.motors)}")
         if len(self.joint_limits) != 3 or any(lo >= hi for lo, hi in self.joint_limits):
             raise ValueError(f"joint_limits must be 3 (lower, upper) pairs, got {self.joint_limits!r}")
-
-    @property
-    def dof(self) -> int:
-        return 3
 
     def motors_for(self, dof: int) -> tuple[MotorParams, ...]:
         """The motors of the 3- or 6-DOF arm."""

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from felnn import storage
+from felnn.features import DEFAULT_SIGN_WIDTH
 from felnn.symbolic.codegen import cached_module, description_key, render
 from felnn.symbolic.derivation import KINDS, derive, describe, form_options
 
@@ -131,7 +132,7 @@ def symbolic_basis(
     merge: str = "compact",
     angle_sums: bool | None = None,
     eliminate: str | None = None,
-    sign_width: float = 0.05,
+    sign_width: float = DEFAULT_SIGN_WIDTH,
     cache_dir: str | Path | None = None,
     regenerate: bool = False,
 ) -> SymbolicBasis:
