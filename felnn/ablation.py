@@ -353,7 +353,7 @@ def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bo
         config: What to run.
         use_cache: Reuse finished jobs from ``<logdir>/cache`` written by the same
             job-defining settings.
-        progress: Print one line per finished job.
+        progress: Show a progress bar over all jobs, with a count and an ETA.
 
     Raises:
         felnn.storage.RunLockedError: Another process runs an ablation in ``config.logdir``.
@@ -375,22 +375,33 @@ def _run_ablation(config: AblationConfig, use_cache: bool, progress: bool) -> di
             todo.append(job)
     reused = len(results)
     workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        # Over all jobs, the cached ones counted as done: the count and the ETA are the ablation's.
+        bar = tqdm(total=len(jobs), initial=reused, unit="job", desc="ablation", dynamic_ncols=True)
 
     def finished(job, result) -> None:
         results[job] = result
-        if progress:
-            print(f"done {job} in {result['wall_s']:.1f} s", flush=True)
+        if bar is not None:
+            bar.set_postfix_str(f"{'-'.join(map(str, job))}: {result['wall_s']:.0f} s", refresh=False)
+            bar.update(1)
 
-    if todo and workers == 1:
-        for job in todo:
-            finished(job, _job_to_cache(config, key, *job))
-    elif todo:
-        # Slow jobs first, so that the pool does not end waiting on one of them.
-        todo.sort(key=lambda j: (not LEARNERS[j[0]] or LEARNERS[j[0]].get("model") != "mlp", j))
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_job_to_cache, config, key, *job): job for job in todo}
-            for fut in as_completed(futures):
-                finished(futures[fut], fut.result())
+    try:
+        if todo and workers == 1:
+            for job in todo:
+                finished(job, _job_to_cache(config, key, *job))
+        elif todo:
+            # Slow jobs first, so that the pool does not end waiting on one of them.
+            todo.sort(key=lambda j: (not LEARNERS[j[0]] or LEARNERS[j[0]].get("model") != "mlp", j))
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+                futures = {pool.submit(_job_to_cache, config, key, *job): job for job in todo}
+                for fut in as_completed(futures):
+                    finished(futures[fut], fut.result())
+    finally:
+        if bar is not None:
+            bar.close()
     summary = summarize(config, [results[j] for j in jobs])
     summary["jobs_run"], summary["jobs_reused"] = len(todo), reused
     atomic_write_json(Path(config.logdir) / "results.json", summary)

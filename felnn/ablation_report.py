@@ -77,7 +77,10 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
     for name, text in tables.items():
         atomic_write_text(out / name, text)
     figures = _plots(config, rows, out)
-    return {"config": asdict(config), "rows": rows, "tables": list(tables), "figures": figures}
+    from felnn import __version__
+
+    return {"schema": 1, "felnn_version": __version__, "config": asdict(config), "rows": rows,
+            "tables": list(tables), "figures": figures}  # fmt: skip
 
 
 def _main_table(rows: list[dict]) -> str:

@@ -1,4 +1,8 @@
-"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]`` and ``felnn ablate [--quick]``."""
+"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]`` and ``felnn ablate [--quick]``.
+
+Each prints a readable summary table when it is done (``--json``: the same as JSON, for
+scripts); PyBullet's own prints never reach stdout.
+"""
 
 from __future__ import annotations
 
@@ -46,16 +50,19 @@ def _parser() -> argparse.ArgumentParser:
         description="Feedback-error-learning experiments (Miyamoto et al. 1988)",
         epilog="exit codes: 0 done, 1 stopped (divergence, an unusable file, a busy folder), 2 bad input, 130 Ctrl-C",
     )
+    from felnn import __version__
+
+    p.add_argument("--version", action="version", version=f"felnn {__version__}")
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     debug = argparse.ArgumentParser(add_help=False)
     debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run one of the paper's experiments", parents=[debug])
-    r.add_argument("preset", choices=_PRESETS)
+    r.add_argument("preset", choices=_PRESETS, help="the paper's experiment: gains, time constants and payload")
     r.add_argument("--repetitions", type=int, help="repetitions of the 6 s pattern (default 300)")
     r.add_argument("--logdir", help="output root (default runs)")
     r.add_argument("--name", help="run name (default: the preset)")
-    r.add_argument("--model", choices=("basis", "mlp"))
+    r.add_argument("--model", choices=("basis", "mlp"), help="Table-1 basis (default) or the three-layer MLP")
     r.add_argument("--tau", type=_tau, help="time constant (s) or 'table2'")
     r.add_argument(
         "--robot", help="puma (default), iiwa, panda, or the path of a serial URDF; other arms use PD gains from "
@@ -68,24 +75,29 @@ def _parser() -> argparse.ArgumentParser:
         help="any ExperimentConfig field or rule option, parsed by its type, e.g. --set rls.forgetting=0.999 or "
         "--set payload_mass=0.5 (repeatable)",
     )  # fmt: skip
-    r.add_argument("--seed", type=int)
-    r.add_argument("--payload-at", type=int, dest="payload_at")
-    r.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
-    r.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
-    r.add_argument("--no-figures", action="store_true")
+    r.add_argument("--seed", type=int, help="seed of torch and random (the MLP's initialization; default 0)")
+    r.add_argument("--payload-at", type=int, dest="payload_at",
+                   help="attach the payload before this repetition (Exp IV: 150)")  # fmt: skip
+    r.add_argument("--checkpoint-every", type=int, dest="checkpoint_every",
+                   help="repetitions between checkpoints (default 50)")  # fmt: skip
+    r.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint and start over")
+    r.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
 
     a = sub.add_parser("ablate", help="every learner and baseline under Exp II/III gains, over seeds", parents=[debug])
     a.add_argument("--quick", action="store_true", help="the few-minute version (2 seeds, 6 + 3 repetitions)")
     a.add_argument("--learners", type=_names, help="comma-separated subset of " + ",".join(LEARNERS))
     a.add_argument("--conditions", type=_names, help="comma-separated subset of " + ",".join(CONDITIONS))
-    a.add_argument("--seeds", type=int)
-    a.add_argument("--repetitions", type=int)
-    a.add_argument("--payload-repetitions", type=int, dest="payload_repetitions")
+    a.add_argument("--seeds", type=int, help="seeds per (learner, condition) (default 5)")
+    a.add_argument("--repetitions", type=int, help="training repetitions of the 6 s pattern (default 300)")
+    a.add_argument("--payload-repetitions", type=int, dest="payload_repetitions",
+                   help="repetitions after the payload is attached (default 50)")  # fmt: skip
     a.add_argument("--workers", type=int, help="processes (default: all cores)")
     a.add_argument("--logdir", help="output folder (default runs/ablation)")
     a.add_argument("--no-cache", action="store_true", help="rerun every job")
-    a.add_argument("--quiet", action="store_true")
+    a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     return p
 
 
@@ -114,6 +126,10 @@ def _ablate(args) -> int:
         print(f"\nfelnn: interrupted; finished jobs are cached in {Path(config.logdir) / 'cache'}", file=sys.stderr)
         return 130
     out = Path(config.logdir)
+    if args.json:
+        print(json.dumps(finite_json({"rows": summary["rows"], "jobs_run": summary["jobs_run"],
+                                      "jobs_reused": summary["jobs_reused"], "outputs": str(out)}), indent=1))  # fmt: skip
+        return 0
     print((out / "table.md").read_text())
     print(f"{summary['jobs_run']} jobs run, {summary['jobs_reused']} reused from the cache; outputs in {out}")
     return 0
@@ -149,8 +165,11 @@ def _run(args) -> int:
     for k in ("test_mse_before", "test_mse_after", "payload", "weight_rel_error"):
         if k in res:
             summary[k] = res[k]
-    print(json.dumps(finite_json(summary), indent=1))
-    print(f"outputs in {config.out_dir}")
+    if args.json:
+        print(json.dumps(finite_json({**summary, "outputs": str(config.out_dir)}), indent=1))
+    else:
+        print(_summary_table(res))
+        print(f"outputs in {config.out_dir}")
     if res.get("stopped") is not None:
         print(
             f"felnn: run stopped: {res['stopped']}; results.json and the checkpoint hold the last good repetition",
@@ -158,6 +177,39 @@ def _run(args) -> int:
         )
         return 1
     return 0
+
+
+def _summary_table(res: dict) -> str:
+    """The run's result as a readable table: tracking MSE per joint, before and after."""
+
+    def cells(values, fmt="{:.3g}"):
+        return " | ".join(fmt.format(v) for v in values) if values else "-"
+
+    n = len(res.get("mse_first") or res.get("test_mse_before") or [0, 0, 0])
+    head = "| | " + " | ".join(f"joint {j + 1}" for j in range(n)) + " |"
+    lines = [head, "|---" * (n + 1) + "|"]
+    rows = [("training MSE, first repetition (rad²)", res.get("mse_first")),
+            ("training MSE, last repetition (rad²)", res.get("mse_last")),
+            ("improvement (first / last)", res.get("mse_ratio")),
+            ("test MSE, before learning (rad²)", res.get("test_mse_before")),
+            ("test MSE, after learning (rad²)", res.get("test_mse_after")),
+            ("weight error (norm of w - w_true over norm of w_true)", res.get("weight_rel_error"))]  # fmt: skip
+    for label, values in rows:
+        if values is not None:
+            lines.append(f"| {label} | {cells(values)} |")
+    done = res.get("repetitions_done")
+    lines.append("")
+    lines.append(f"{done} repetitions in {res.get('wall_time_s', 0.0):.1f} s" + (
+        f"; stopped: {res['stopped']}" if res.get("stopped") else ""))  # fmt: skip
+    payload = res.get("payload")
+    if payload:
+        from felnn.reports import RECOVERY_FACTOR
+
+        back = payload["repetitions_to_recover"]
+        tail = f"back within {RECOVERY_FACTOR:g}x after {back} repetitions" if back is not None else (
+            "not back within the run")  # fmt: skip
+        lines.append(f"payload: joint-2 MSE {payload['spike_ratio']:.2f}x when attached, {tail}")
+    return "\n".join(lines)
 
 
 class _BadInput(ValueError):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from felnn import storage
+from felnn import __version__, storage
 from felnn.builders import (
     make_feedback,
     make_learning_rule,
@@ -34,8 +34,13 @@ from felnn.reports import recovery, relative_weight_error, weight_report, weight
 from felnn.storage import RunLock
 from felnn.trajectory import Trajectory
 
+#: Version of the layout of ``results.json``: 2 added ``schema``, ``felnn_version`` and
+#: the per-repetition ``mse``, ``ms_ff``, ``ms_fb`` and ``ms_total`` of every joint.
+RESULTS_SCHEMA = 2
+
 __all__ = [
     "CONFIG_RULES",
+    "RESULTS_SCHEMA",
     "TABLE2_TAU",
     "ExperimentConfig",
     "RunInterrupted",
@@ -227,6 +232,8 @@ def _results(config, model, plant, history: History, fixed, train, test, wall) -
     mse, ff, fb = history.mse, history.ms_ff, history.ms_fb
     done = len(history) > 0
     res = {
+        "schema": RESULTS_SCHEMA,
+        "felnn_version": __version__,
         "config": config.to_dict(),
         "repetitions_done": len(history),
         "stopped": history.stopped,

@@ -170,3 +170,37 @@ def test_full_length_experiment(tmp_path, preset):
     res = felnn.run_experiment(ExperimentConfig.preset(preset, logdir=str(tmp_path)))
     assert res["repetitions_done"] == 300 and res["stopped"] is None
     assert res["mse_last"][1] < res["mse_first"][1]
+
+
+def test_cli_version_help_and_readable_or_json_summary(tmp_path, capsys):
+    from felnn.cli import _parser
+
+    with pytest.raises(SystemExit) as info:
+        cli_main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.strip() == f"felnn {felnn.__version__}"
+    parser = _parser()
+    subparsers = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name, sub in subparsers.choices.items():
+        for action in sub._actions:
+            assert action.help, f"felnn {name} {action.option_strings or action.dest} has no help text"
+    base = ["run", "exp1", "--repetitions", "2", "--logdir", str(tmp_path), "--quiet", "--no-figures"]
+    assert cli_main(base) == 0
+    out = capsys.readouterr().out
+    assert "| training MSE, last repetition (rad²) |" in out and "argv[0]" not in out
+    assert cli_main([*base, "--json", "--no-resume"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["mse_last"]) == 3 and summary["outputs"] == str(tmp_path / "exp1")
+    res = json.loads((tmp_path / "exp1" / "results.json").read_text())
+    assert res["schema"] == felnn.experiments.RESULTS_SCHEMA and res["felnn_version"] == felnn.__version__
+    assert len(res["mse"]) == 2 and len(res["mse"][0]) == 3
+
+
+def test_ablate_shows_one_progress_bar_over_all_jobs(tmp_path, capsys):
+    args = ["ablate", "--quick", "--learners", "pd", "--conditions", "exp2", "--seeds", "2", "--workers", "1",
+            "--logdir", str(tmp_path)]  # fmt: skip
+    assert cli_main(args) == 0
+    err = capsys.readouterr().err
+    assert "ablation" in err and "2/2" in err and "job" in err
+    assert cli_main([*args, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["jobs_reused"] == 2 and summary["rows"][0]["learner"] == "pd"

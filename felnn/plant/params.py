@@ -1,9 +1,23 @@
 """Physical parameters of the simulated PUMA 260 (basal three joints), in SI units.
 
 Every number below says where it comes from. "Scaled PUMA 560" means the Corke &
-Armstrong-Helouvry (1994) PUMA 560 value scaled by the length ratio
-s = 0.47 (PUMA 260 upper arm 0.198 m against PUMA 560 0.432 m): masses by s^3 and
-inertias by s^5. No public dynamic parameter set of the PUMA 260 exists, so every
+Armstrong-Helouvry (1994) PUMA 560 value scaled by the length ratio s = 0.47: masses by
+s^3 and inertias by s^5. 0.47 is the forearms' ratio (0.203 m against 0.433 m); the
+upper arms' is 0.198 / 0.432 = 0.458, which would make every scaled mass 7 % and every
+scaled inertia 12 % smaller. Either is an assumption about an arm with no published
+dynamics; 0.47 stands, because every PUMA result of felnn was made with it.
+
+Two more departures from the scaled source stand for the same reason, and are stated
+here so that nobody takes this arm for a scaled PUMA 560:
+
+- The centres of mass (``com_along``, ``com_axis``) are assumptions, about twice the
+  scaled source's offsets, so that gravity and the Coriolis terms load the joints
+  clearly.
+- The motors (:func:`_motor`) reflect more inertia than the PUMA 560's: the armature
+  is 0.8-3.5 x the link inertia M_ii of joint 1 over the joint ranges, 1.6-3.2 x for
+  joint 2 and 6.5 x for joint 3 (the command is in docs/reference.md, section 4),
+  more than the PUMA 560's. A small geared arm is like that; it also
+  makes the motor terms (A, B, Fc) a large part of the voltage. No public dynamic parameter set of the PUMA 260 exists, so every
 mass, inertia and motor constant is an assumption, chosen once to be plausible and
 documented here; it is not tuned afterwards to make results look good.
 
@@ -157,18 +171,25 @@ class Puma260Params:
             centre of mass is on the joint-1 axis. Assumption.
         upper_arm_link: Link 2. Scaled PUMA 560 mass (17.4 kg) and inertias
             (0.13, 0.524, 0.539 kg m^2); centre of mass positions are assumptions.
-        forearm_link: Link 3. Scaled PUMA 560 mass (4.8 kg) and inertias
-            (0.066, 0.086, 0.0125 kg m^2), except that 0.066 is raised to 0.076: the
-            published set violates the triangle inequality of a rigid body, which
-            PyBullet would accept but no body has. Centre of mass positions are
-            assumptions.
+        forearm_link: Link 3. Scaled PUMA 560 mass (4.8 kg) and inertias. The source
+            lists (0.066, 0.086, 0.0125) kg m^2 in its own link frame; here, in this
+            model's frame (x' across the link, y' the joint axis, z' along the link),
+            they are (Ixx', Iyy', Izz') = (0.086, 0.076, 0.0125) x s^5: the small moment
+            about the long axis stays the long axis', the mapping of the other two is an
+            assumption, and 0.066 is raised to 0.076 because the published set violates
+            the triangle inequality of a rigid body (PyBullet would accept it; no body
+            has it). Centre of mass positions are assumptions.
         hand_mass: Wrist and flange, lumped as a point mass at the hand (kg), in the
             3-DOF arm. Assumption.
         wrist_links: Links 4-6 of the 6-DOF arm (``PumaPlant(dof=6)``), which replace the
-            hand point mass: scaled PUMA 560 masses (0.34, 0.35, 0.09 kg) and inertias;
-            centres of mass are assumptions (link 4's is off its roll axis by 5 mm so
-            that gravity loads joint 4). Joint 4 rolls about the forearm (z'), joint 5
-            pitches (y'), joint 6 rolls (z'), all at the wrist centre.
+            hand point mass: masses 0.34, 0.35 and 0.09 kg scaled by s^3, and scaled
+            PUMA 560 inertias. The source's link masses are 0.82, 0.34 and 0.09 kg:
+            link 4 took link 5's 0.34 kg, a slip that makes it 0.05 kg lighter after
+            scaling. It stands (the 6-DOF results were made with it); the arm is still
+            an assumption, not a scaled PUMA 560. Centres of mass are assumptions (link
+            4's is off its roll axis by 5 mm so that gravity loads joint 4). Joint 4
+            rolls about the forearm (z'), joint 5 pitches (y'), joint 6 rolls (z'), all
+            at the wrist centre.
         flange: Wrist centre to the flange, where the 6-DOF payload sits (m). Assumption.
         wrist_motors: Motors of joints 4-6; gear ratios of the PUMA 560 wrist (76, 72, 76).
         wrist_limits: Joint limits of joints 4-6 (rad). Assumption.
