@@ -83,52 +83,46 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
             "tables": list(tables), "figures": figures}  # fmt: skip
 
 
-def _main_table(rows: list[dict]) -> str:
-    lines = [
-        "| condition | learner | train MSE / PD | test MSE / PD | reps to 10x | payload: reps to 2x / to 1.1x "
-        "| ms V_i (V²) | ms V_f (V²) | ms V (V²) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        recovery = (
-            f"{_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)}"
-            if r["adapts"]
-            else "n/a (fixed)"
-        )
-        lines.append(
-            f"| {r['condition']} | {r['learner']} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
-            f"| {_fmt(r['reps_to_10x'], integer=True)} | {recovery} "
-            f"| {_fmt(r['ms_ff'])} | {_fmt(r['ms_fb'])} | {_fmt(r['ms_total'])} |"
-        )
+def _recovery_cell(row: dict) -> str:
+    """Repetitions after the payload until the MSE is back within 2x, then 1.1x."""
+    return f"{_fmt(row['payload_recovery_2x'], integer=True)} / {_fmt(row['payload_recovery'], integer=True)}"
+
+
+def _table(columns: list[str], body: list[list[str]]) -> str:
+    """A Markdown table: a header row of ``columns``, then one row per list of cells."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in body]
     return "\n".join(lines) + "\n"
+
+
+def _main_table(rows: list[dict]) -> str:
+    columns = ["condition", "learner", "train MSE / PD", "test MSE / PD", "reps to 10x",
+               "payload: reps to 2x / to 1.1x", "ms V_i (V²)", "ms V_f (V²)", "ms V (V²)"]  # fmt: skip
+    body = [
+        [r["condition"], r["learner"], _fmt(r["train_rel"]), _fmt(r["test_rel"]), _fmt(r["reps_to_10x"], integer=True),
+         _recovery_cell(r) if r["adapts"] else "n/a (fixed)", _fmt(r["ms_ff"]), _fmt(r["ms_fb"]), _fmt(r["ms_total"])]
+        for r in rows
+    ]  # fmt: skip
+    return _table(columns, body)
 
 
 def _rules_table(rows: list[dict]) -> str:
-    lines = [
-        "| condition | rule | reps to 10x | reps to 100x | final MSE / PD | test MSE / PD "
-        "| payload: reps to 2x / to 1.1x | weight error |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        if "weight_rel_error" not in r or r["learner"] == "direct_inverse":
-            continue
-        rule = {"basis": "paper (Table 2)"}.get(r["learner"], r["learner"].removeprefix("basis_"))
-        lines.append(
-            f"| {r['condition']} | {rule} | {_fmt(r['reps_to_10x'], integer=True)} "
-            f"| {_fmt(r['reps_to_100x'], integer=True)} | {_fmt(r['train_rel'])} | {_fmt(r['test_rel'])} "
-            f"| {_fmt(r['payload_recovery_2x'], integer=True)} / {_fmt(r['payload_recovery'], integer=True)} "
-            f"| {_fmt(r['weight_rel_error'])} |"
-        )
-    return "\n".join(lines) + "\n"
+    columns = ["condition", "rule", "reps to 10x", "reps to 100x", "final MSE / PD", "test MSE / PD",
+               "payload: reps to 2x / to 1.1x", "weight error"]  # fmt: skip
+    body = [
+        [r["condition"], {"basis": "paper (Table 2)"}.get(r["learner"], r["learner"].removeprefix("basis_")),
+         _fmt(r["reps_to_10x"], integer=True), _fmt(r["reps_to_100x"], integer=True), _fmt(r["train_rel"]),
+         _fmt(r["test_rel"]), _recovery_cell(r), _fmt(r["weight_rel_error"])]
+        for r in rows
+        if "weight_rel_error" in r and r["learner"] != "direct_inverse"
+    ]  # fmt: skip
+    return _table(columns, body)
 
 
 def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
-    head = " | ".join(f"{s:g}x speed" for s in config.speeds)
-    lines = [f"| condition | learner | {head} |", "|---|---|" + "---|" * len(config.speeds)]
-    for r in rows:
-        cells = " | ".join(_fmt(r["generalization"][str(s)]) for s in config.speeds)
-        lines.append(f"| {r['condition']} | {r['learner']} | {cells} |")
-    return "\n".join(lines) + "\n"
+    columns = ["condition", "learner", *(f"{s:g}x speed" for s in config.speeds)]
+    body = [[r["condition"], r["learner"], *(_fmt(r["generalization"][str(s)]) for s in config.speeds)] for r in rows]
+    return _table(columns, body)
 
 
 def _plots(config: AblationConfig, rows: list[dict], out: Path) -> list[str]:
