@@ -137,7 +137,7 @@ for device in devices:
 
 # The per-state loops: float64 on the CPU only.
 loop_sizes = sorted({min(n, args.loop_cap) for n in sizes})
-bias = plant._sim.bias
+bias = plant.simulator.bias
 for n in loop_sizes:
     q, qd, qdd = (x.tolist() for x in states(n, torch.float64, "cpu"))
 

@@ -28,7 +28,7 @@ def main() -> None:
     for k in range(args.steps):
         q = plant.step_list(pd.compute(qs[k % n], vs[k % n], q))
     per_step = (time.perf_counter() - t0) / args.steps
-    sim = plant._sim
+    sim = plant.simulator
     t0 = time.perf_counter()
     for _ in range(args.steps):
         sim.step()

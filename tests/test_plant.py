@@ -195,7 +195,7 @@ def test_mass_matrix_matches_pybullet_and_is_symmetric(rng, plant):
     q, _, _ = random_states(rng, 10)
     m = mass_matrix(puma260_chain(plant.params), q)
     for i in range(10):
-        pb = torch.tensor(plant._sim.mass_matrix(q[i].tolist()), dtype=torch.float64)
+        pb = torch.tensor(plant.simulator.mass_matrix(q[i].tolist()), dtype=torch.float64)
         assert rel_err(pb, m[i]) < PHYSICS_RTOL
     assert torch.allclose(m, m.transpose(-1, -2))
 

@@ -76,7 +76,7 @@ def _bullet_volts(plant, q, qd, qdd):
     """PyBullet's calculateInverseDynamics plus the motor model (Eq. 3), volts."""
     motors = plant.params.motors_for(plant.dof)
     width = plant.params.coulomb_width
-    tau = plant._sim.bias(q.tolist(), qd.tolist(), qdd.tolist())
+    tau = plant.simulator.bias(q.tolist(), qd.tolist(), qdd.tolist())
     return np.array([
         (t + m.armature * a + m.viscous * v + m.coulomb * np.tanh(v / width)) / m.gain
         for t, m, v, a in zip(tau, motors, qd.tolist(), qdd.tolist())

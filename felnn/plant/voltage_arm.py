@@ -99,6 +99,13 @@ class VoltageArm:
         self.attach_payload(0.0)
 
     @property
+    def simulator(self):
+        """The PyBullet world (:class:`felnn.plant.bullet.BulletSim`) this plant steps: for
+        benchmarks and tests that time or query PyBullet itself. Stepping it directly
+        bypasses the motor model."""
+        return self._sim
+
+    @property
     def time(self) -> float:
         """Simulated time since the last reset (s)."""
         return self._steps * self.physics_dt
