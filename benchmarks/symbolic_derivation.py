@@ -51,9 +51,9 @@ def _one(robot: str, dof: int) -> dict:
         path.write_text(general_urdf(dof))
         arm = load_urdf(path)
     else:
-        from felnn.plant.arm_plant import ROBOTS, _data_path
+        from felnn.plant.arm_plant import ROBOTS, pybullet_data_path
 
-        arm = load_urdf(_data_path(ROBOTS[robot][0]), ROBOT_LINKS[robot].format(dof))
+        arm = load_urdf(pybullet_data_path(ROBOTS[robot][0]), ROBOT_LINKS[robot].format(dof))
     t0 = time.perf_counter()
     d = derive(arm, merge="kind")
     return {"seconds": time.perf_counter() - t0, "sizes": [len(s) for s in d.subsystems]}

@@ -29,9 +29,9 @@ from felnn.features import DEFAULT_SIGN_WIDTH
 from felnn.plant.arm import ArmModel, load_urdf
 from felnn.plant.arm_dynamics import mass_matrix, rnea
 from felnn.plant.bullet import BulletSim
-from felnn.plant.voltage_arm import MAX_PAYLOAD, VoltageArm, _positive_number, physics_substeps
+from felnn.plant.voltage_arm import MAX_PAYLOAD, VoltageArm, physics_substeps, positive_number
 
-__all__ = ["ROBOTS", "ArmPlant", "JointMotor"]
+__all__ = ["ROBOTS", "ArmPlant", "JointMotor", "pybullet_data_path"]
 
 #: Coulomb friction of a sized motor, as a share of the joint's effort limit.
 COULOMB_SHARE = 0.02
@@ -63,7 +63,7 @@ class JointMotor:
 
     def __post_init__(self) -> None:
         for name in ("gain", "voltage_limit"):
-            _positive_number(name, getattr(self, name))
+            positive_number(name, getattr(self, name))
         for name in ("armature", "viscous", "coulomb"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
@@ -102,7 +102,8 @@ class JointMotor:
         return cls(1.0, 0.0, 0.0, 0.0, effort if math.isfinite(effort) else 1e12)
 
 
-def _data_path(name: str) -> str:
+def pybullet_data_path(name: str) -> str:
+    """The path of a file inside PyBullet's bundled ``pybullet_data``."""
     import pybullet_data
 
     return str(Path(pybullet_data.getDataPath()) / name)
@@ -149,12 +150,12 @@ class ArmPlant(VoltageArm):
         coulomb_width: float = DEFAULT_SIGN_WIDTH,
     ) -> None:
         nominal = urdf if isinstance(urdf, ArmModel) else load_urdf(urdf, end_link, gravity=gravity)
-        physics_dt = _positive_number("physics_dt", physics_dt)
-        control_dt = _positive_number("control_dt", control_dt)
-        self.coulomb_width = _positive_number("coulomb_width", coulomb_width)
+        physics_dt = positive_number("physics_dt", physics_dt)
+        control_dt = positive_number("control_dt", control_dt)
+        self.coulomb_width = positive_number("coulomb_width", coulomb_width)
         n_sub = physics_substeps(physics_dt, control_dt)
         if encoder_resolution is not None:
-            encoder_resolution = _positive_number("encoder_resolution", encoder_resolution)
+            encoder_resolution = positive_number("encoder_resolution", encoder_resolution)
         self.physics_dt, self.control_dt, self._n_sub = physics_dt, control_dt, n_sub
         self.encoder_resolution = encoder_resolution
         self._nominal = self.arm = nominal
@@ -199,7 +200,7 @@ class ArmPlant(VoltageArm):
         if name not in ROBOTS:
             raise ValueError(f"unknown robot {name!r}; choose from {sorted(ROBOTS)} or give a URDF path")
         path, end = ROBOTS[name]
-        return cls(_data_path(path), end_link=kwargs.pop("end_link", end), **kwargs)
+        return cls(pybullet_data_path(path), end_link=kwargs.pop("end_link", end), **kwargs)
 
     def _make_motors(self, motors) -> tuple[JointMotor, ...]:
         if motors == "ideal":

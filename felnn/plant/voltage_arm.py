@@ -12,7 +12,15 @@ import math
 
 import torch
 
-__all__ = ["MAX_CONTROL_DT", "MAX_JOINT_SPEED", "MAX_PAYLOAD", "MAX_SUBSTEPS", "VoltageArm", "physics_substeps"]
+__all__ = [
+    "MAX_CONTROL_DT",
+    "MAX_JOINT_SPEED",
+    "MAX_PAYLOAD",
+    "MAX_SUBSTEPS",
+    "VoltageArm",
+    "physics_substeps",
+    "positive_number",
+]
 
 #: The largest payload the plant accepts (kg): twice the PUMA 260's rated 1 kg. More
 #: is not a load this arm can carry, and is refused rather than simulated.
@@ -28,7 +36,8 @@ MAX_CONTROL_DT = 1.0
 MAX_JOINT_SPEED = 50.0
 
 
-def _positive_number(name: str, value) -> float:
+def positive_number(name: str, value) -> float:
+    """``value`` as a float, if it is a finite positive number; else an error naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"{name} must be a number, got {value!r}")
     if not (math.isfinite(value) and value > 0):
