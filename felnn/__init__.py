@@ -31,6 +31,7 @@ _EXPORTS = {
     "FELOptimizer": "felnn.optim",
     "FeedbackErrorRule": "felnn.optim",
     "History": "felnn.learning",
+    "RunCallback": "felnn.learning",
     "LinkParams": "felnn.plant",
     "MLPInverseDynamics": "felnn.models",
     "MODELS": "felnn.models",
@@ -85,6 +86,7 @@ __all__ = [
     "PumaPlant",
     "RLSOptimizer",
     "RegressorBasis",
+    "RunCallback",
     "SymbolicBasis",
     "Table1Basis",
     "Trajectory",
@@ -135,7 +137,7 @@ if TYPE_CHECKING:  # static tools see the real imports
     from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
     from felnn.features import table1_features
     from felnn.kinematics import Kinematics
-    from felnn.learning import History, run
+    from felnn.learning import History, RunCallback, run
     from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
     from felnn.optim import (
         RULES,

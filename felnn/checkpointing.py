@@ -128,5 +128,6 @@ class Checkpoints(RunCallback):
         self.snapshot = snapshot(done, *self.parts, history, self.fixed)
         if done % self.config.checkpoint_every == 0 or done == self.config.repetitions:
             self.write(self.snapshot)
-        if self.interrupts.requested:
+        if self.interrupts.requested and done < self.config.repetitions:
+            # After the last repetition there is nothing to stop: the run writes its outputs.
             raise KeyboardInterrupt

@@ -143,7 +143,8 @@ def _run(args) -> int:
                               "payload_at", "checkpoint_every", "robot"))  # fmt: skip
     try:
         for key, text in args.set:
-            overrides[key] = ExperimentConfig.parse_value(key, text)
+            value = ExperimentConfig.parse_value(key, text)
+            overrides[ExperimentConfig.canonical_key(key)] = value
         if args.no_figures:
             overrides["figures"] = False
         config = ExperimentConfig.preset(args.preset, **overrides)

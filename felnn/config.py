@@ -423,6 +423,12 @@ class ExperimentConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @staticmethod
+    def canonical_key(key: str) -> str:
+        """A key as ``--set`` and :meth:`from_dict` read it: a flat option name of
+        :data:`LEGACY_OPTION_NAMES` as ``rule.option``, any other key as it is."""
+        return ".".join(LEGACY_OPTION_NAMES[key]) if key in LEGACY_OPTION_NAMES else key
+
     def hparams(self) -> dict[str, float | str | bool]:
         """The fields that define the run (:meth:`identity`), flattened to one scalar type
         each, for TensorBoard's HParams tab: options as ``rls.forgetting``, ``tau`` and
@@ -478,8 +484,10 @@ class ExperimentConfig:
 
 def _legacy_warning(key: str) -> str:
     rule, option = LEGACY_OPTION_NAMES[key]
+    # A FutureWarning, not a DeprecationWarning: Python shows it by default, from the
+    # command line too.
     warnings.warn(f"config key {key!r} is now {rule}.{option} (a mapping per rule); {key!r} still works",
-                  DeprecationWarning, stacklevel=4)  # fmt: skip
+                  FutureWarning, stacklevel=2)  # fmt: skip
     return f"{rule}.{option}"
 
 

@@ -213,8 +213,7 @@ def _write_outputs(config, out: Path, model, plant, history, fixed, train, test,
     if results["mse_last"]:
         metrics = {"hparam/mse_joint2_last": results["mse_last"][1], "hparam/mse_ratio_joint2": results["mse_ratio"][1]}
     metrics = {k: v for k, v in metrics.items() if math.isfinite(v)}
-    hparams = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in config.to_dict().items()}
-    writer.add_hparams(hparams, metrics, run_name=".")
+    writer.add_hparams(config.hparams(), metrics, run_name=".")
     storage.atomic_write_json(out / "results.json", results)
     if "weights" in results:
         storage.atomic_write_text(out / "weights.md", weights_markdown(results["weights"]))

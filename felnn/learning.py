@@ -121,8 +121,8 @@ class History:
 class RunCallback:
     """Hooks that :func:`run` calls between repetitions; override what you need.
 
-    A hook may raise to end the run (``KeyboardInterrupt`` for a requested stop): the
-    exception leaves :func:`run` with every finished repetition in the history.
+    A hook may raise to end the run (``KeyboardInterrupt`` for a requested stop); pass
+    ``run(history=...)`` to keep, in that history, every repetition that finished.
     """
 
     def on_repetition_start(self, repetition: int, plant) -> None:
@@ -224,10 +224,13 @@ class _AutogradModel:
 
     def voltage(self, k: int, v_fb: list[float]) -> list[float]:
         v_ff_t = self.model(*self.samples[k])
+        # Read before the step: an output that shares storage with a parameter would
+        # otherwise report the updated value, not the one applied.
+        v_ff = v_ff_t.detach().to(torch.float64).tolist()
         self.optimizer.zero_grad(set_to_none=True)
         fel_backward(v_ff_t, torch.tensor(v_fb, dtype=v_ff_t.dtype))
         self.optimizer.step()
-        return v_ff_t.detach().to(torch.float64).tolist()
+        return v_ff
 
 
 def _feedforward(model, optimizer, trajectory: Trajectory, n: int, fast: bool):
@@ -282,6 +285,10 @@ def _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces,
             raise TypeError(f"callbacks must be RunCallback instances, got {cb!r}")
     if history is not None and not isinstance(history, History):
         raise TypeError(f"history must be a felnn.History or None, got {history!r}")
+    if history is not None and history.n_joints != trajectory.n_joints:
+        raise ValueError(
+            f"history has {history.n_joints} joints, the trajectory {trajectory.n_joints}: it belongs to another run"
+        )
 
 
 def _check_parts(plant, ctrl: FELController, trajectory: Trajectory, n: int, snapshot_every) -> None:

@@ -218,7 +218,8 @@ class RegressorBasis:
         """
         n, batch = self._n, q.shape[0]
         width = (13 if self.friction else 10) * n
-        key = (batch, q.dtype, q.device)
+        # A workspace made under inference mode cannot be written outside it.
+        key = (batch, q.dtype, q.device, torch.is_inference_mode_enabled())
         reuse = reuse and batch * n * width * q.element_size() <= _MAX_WORKSPACE_BYTES
         if reuse and self._workspace is not None and self._workspace[0] == key:
             y = self._workspace[1]
@@ -252,12 +253,16 @@ class RegressorBasis:
         index = self._index[key]
         # Every joint's columns by one gather, then views per joint; in chunks of states
         # on the CPU, so that the recursion's intermediates stay in cache.
-        chunk = max(1, q.shape[0]) if (q.device.type != "cpu" or not reuse) else _CPU_CHUNK
-        picked = q.new_empty(q.shape[0], index.numel())
-        for start in range(0, q.shape[0], chunk):
-            part = slice(start, start + chunk)
-            y = self._full(q[part], qd[part], qdd[part], reuse=reuse)
-            torch.index_select(y.reshape(y.shape[0], -1), 1, index, out=picked[part])
+        if not reuse or q.device.type != "cpu":
+            # One pass, differentiable (no out= and no workspace).
+            y = self._full(q, qd, qdd, reuse=False)
+            picked = y.reshape(y.shape[0], -1).index_select(1, index)
+        else:
+            picked = q.new_empty(q.shape[0], index.numel())
+            for start in range(0, q.shape[0], _CPU_CHUNK):
+                part = slice(start, start + _CPU_CHUNK)
+                y = self._full(q[part], qd[part], qdd[part], reuse=True)
+                torch.index_select(y.reshape(y.shape[0], -1), 1, index, out=picked[part])
         return tuple(x.reshape(*batch, size) for x, size in zip(picked.split(self.sizes, 1), self.sizes, strict=True))
 
     def weights_for(self, parameters, armature=None, viscous=None, coulomb=None, gain=None) -> tuple[torch.Tensor, ...]:

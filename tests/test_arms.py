@@ -514,3 +514,30 @@ def test_the_symbolic_basis_reads_only_kinematics_of_a_general_arm():
             symbolic_basis(plant, structural=True)
         with pytest.raises(ValueError, match="expected a Chain, a Kinematics"):
             symbolic_basis(object())
+
+
+def test_the_regressor_basis_takes_autograd_and_inference_mode():
+    """The reused workspace is for plain calls: inputs that need a gradient go through a
+    differentiable path, and inference mode never leaves a workspace others cannot write."""
+    with ArmPlant.preset("iiwa") as plant:
+        basis = plant.basis()
+        q, qd, qdd = _states(plant.arm, 5)
+        ref = basis(q, qd, qdd)
+        qg = q.clone().requires_grad_(True)
+        out = basis(qg, qd, qdd)
+        assert all(torch.allclose(a, b, rtol=1e-12, atol=1e-12) for a, b in zip(out, ref))
+        sum(x.sum() for x in out).backward()
+        assert qg.grad is not None and torch.isfinite(qg.grad).all()
+        with torch.inference_mode():
+            inside = basis(q, qd, qdd)
+        again = basis(q, qd, qdd)
+        assert all(torch.equal(a, b) for a, b in zip(again, ref)) and all(
+            torch.equal(a, b) for a, b in zip(inside, ref)
+        )
+        empty = basis(q[:0], qd[:0], qdd[:0])
+        assert [x.shape for x in empty] == [(0, s) for s in basis.sizes]
+
+
+def test_puma_plant_has_no_robot_presets():
+    with pytest.raises(TypeError, match=r"ArmPlant.preset\('iiwa'\)"):
+        felnn.PumaPlant.preset("iiwa")

@@ -204,3 +204,57 @@ def test_ablate_shows_one_progress_bar_over_all_jobs(tmp_path, capsys):
     assert cli_main([*args, "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["jobs_reused"] == 2 and summary["rows"][0]["learner"] == "pd"
+
+
+def test_run_calls_its_callbacks_and_continues_a_history(plant):
+    """Hooks see every repetition in order; run(history=) appends to the given history,
+    and a hook that raises leaves the finished repetitions in it."""
+
+    class Recorder(felnn.RunCallback):
+        def __init__(self):
+            self.calls = []
+
+        def on_repetition_start(self, repetition, plant):
+            self.calls.append(("start", repetition))
+
+        def on_repetition_end(self, repetition, history):
+            self.calls.append(("end", repetition, len(history)))
+            if repetition == 3:
+                raise KeyboardInterrupt
+
+    tr = felnn.training_pattern()
+    whole = felnn.run(plant, None, PDController(60, 1.2), tr, 4)
+    history, pd = felnn.History(3), PDController(60, 1.2)  # one controller: its state carries over
+    first = felnn.run(plant, None, pd, tr, 2, history=history)
+    assert first is history and history.repetitions == [0, 1]
+    rec = Recorder()
+    with pytest.raises(KeyboardInterrupt):
+        felnn.run(plant, None, pd, tr, 3, start_repetition=2, reset=False, history=history, callbacks=[rec])
+    assert rec.calls == [("start", 2), ("end", 2, 3), ("start", 3), ("end", 3, 4)]
+    assert history.repetitions == [0, 1, 2, 3] and torch.equal(history.mse, whole.mse)
+    with pytest.raises(ValueError, match="history has 7 joints"):
+        felnn.run(plant, None, PDController(60, 1.2), tr, 1, history=felnn.History(7))
+    with pytest.raises(TypeError, match="RunCallback"):
+        felnn.run(plant, None, PDController(60, 1.2), tr, 1, callbacks=[print])
+
+
+def test_a_ctrl_c_in_the_last_repetition_still_writes_the_outputs(tmp_path, monkeypatch):
+    """The first Ctrl-C asks to stop at the next repetition boundary: after the last
+    repetition that is the end of the run, which writes its results as usual."""
+    import felnn.experiments as ex
+    import felnn.learning as learning
+
+    config = ExperimentConfig.preset("exp2", repetitions=2, logdir=str(tmp_path), figures=False, test=None)
+    real = learning._Loop.repetition
+
+    def request_stop(self, rep, *a, **k):
+        if rep == 1:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(self, rep, *a, **k)
+
+    monkeypatch.setattr(learning._Loop, "repetition", request_stop)
+    res = ex.run_experiment(config)
+    assert res["repetitions_done"] == 2 and (tmp_path / "exp2" / "results.json").exists()

@@ -250,7 +250,7 @@ def test_cli_rejects_a_bad_setting(capsys):
 def test_the_flat_option_names_still_work_with_a_warning(tmp_path, capsys):
     from felnn.cli import main as cli_main
 
-    with pytest.warns(DeprecationWarning, match="'rls_forgetting' is now rls.forgetting"):
+    with pytest.warns(FutureWarning, match="'rls_forgetting' is now rls.forgetting"):
         config = ExperimentConfig.from_dict({"rule": "rls", "rls_forgetting": 0.99, "nlms_mu": 0.1})
     assert config.rls["forgetting"] == 0.99 and config.rls["delta"] == 0.03 and config.nlms["mu"] == 0.1
     # A checkpoint written with the flat names is the same run as the grouped config.
@@ -260,7 +260,7 @@ def test_the_flat_option_names_still_work_with_a_warning(tmp_path, capsys):
     assert config.differences({**saved, "rls_delta": 0.3}) == {
         "rls": ({"forgetting": 0.99, "delta": 0.3, "regularized": True}, config.rls)
     }
-    with pytest.warns(DeprecationWarning):
+    with pytest.warns(FutureWarning):
         assert cli_main(["run", "exp2", "--set", "rls_forgetting=1.5", "--repetitions", "1"]) == 2
     assert "rls.forgetting must be in (0, 1], got 1.5" in capsys.readouterr().err
 

@@ -90,6 +90,12 @@ class PumaPlant(ArmPlant):
             coulomb_width=self.params.coulomb_width,
         )
 
+    @classmethod
+    def preset(cls, name: str, **kwargs):
+        """Not for the PUMA, which is one robot: the named URDF robots are
+        :meth:`felnn.ArmPlant.preset`."""
+        raise TypeError(f"PumaPlant is the PUMA 260 itself; use felnn.ArmPlant.preset({name!r}) for a named robot")
+
     def _arm_of(self, chain):
         m = self._puma_motors
         return arm_from_chain(chain, self._limits, effort=[x.gain * x.voltage_limit for x in m],
