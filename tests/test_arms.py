@@ -356,7 +356,7 @@ def test_a_robot_that_is_no_file_is_bad_input(tmp_path):
 
 @pytest.mark.slow
 def test_full_arm_result(tmp_path):
-    """The README's table: RLS on the iiwa and the Panda, 10 repetitions."""
+    """The table of docs/results.md: RLS on the iiwa and the Panda, 10 repetitions."""
     import subprocess
     import sys
     from pathlib import Path
