@@ -211,7 +211,11 @@ def _write_outputs(config, out: Path, model, plant, history, fixed, train, test,
             results["figures"] = [p.name for p in paths]
     metrics = {}
     if results["mse_last"]:
-        metrics = {"hparam/mse_joint2_last": results["mse_last"][1], "hparam/mse_ratio_joint2": results["mse_ratio"][1]}
+        # In the tracking group, which TensorBoard lists first (groups sort by name).
+        metrics = {
+            "tracking/final/rms_error_mrad_joint2": 1e3 * math.sqrt(results["mse_last"][1]),
+            "tracking/final/improvement_joint2": results["mse_ratio"][1],
+        }
     metrics = {k: v for k, v in metrics.items() if math.isfinite(v)}
     writer.add_hparams(config.hparams(), metrics, run_name=".")
     storage.atomic_write_json(out / "results.json", results)

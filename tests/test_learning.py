@@ -258,3 +258,15 @@ def test_a_ctrl_c_in_the_last_repetition_still_writes_the_outputs(tmp_path, monk
     monkeypatch.setattr(learning._Loop, "repetition", request_stop)
     res = ex.run_experiment(config)
     assert res["repetitions_done"] == 2 and (tmp_path / "exp2" / "results.json").exists()
+
+
+def test_hparams_give_each_field_one_type_across_runs():
+    """TensorBoard's parallel coordinates break on a field that is a number in one run and
+    text in another: tau, payload_at and the gains are always text, options flattened."""
+    configs = [ExperimentConfig.preset("exp1"), ExperimentConfig.preset("exp4"),
+               ExperimentConfig.preset("exp2", rule="rls", robot="iiwa")]  # fmt: skip
+    rows = [c.hparams() for c in configs]
+    assert all(set(r) == set(rows[0]) for r in rows) and "name" not in rows[0] and "logdir" not in rows[0]
+    for key in rows[0]:
+        assert len({type(r[key]) for r in rows}) == 1, (key, [r[key] for r in rows])
+    assert rows[2]["rls.forgetting"] == 0.9995 and rows[1]["payload_at"] == "150" and rows[0]["tau"] == "1000.0"
