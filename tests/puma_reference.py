@@ -14,8 +14,10 @@ import argparse
 import hashlib
 import json
 import math
+import platform
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import felnn
@@ -55,6 +57,22 @@ def _learned(rule: str, repetitions: int) -> dict:
         return {"mse": h.mse.tolist(), "weight_bits": _bits([w.detach() for w in model.weights])}
 
 
+def machine() -> dict:
+    """What the last bits may depend on besides felnn: the CPU (BLAS and LAPACK pick
+    their kernels by it) and the numeric libraries."""
+    flags, model = "", ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and not model:
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("flags") and not flags:
+                flags = line.split(":", 1)[1]
+    except OSError:
+        pass
+    simd = [f for f in ("avx512f", "avx2", "fma") if f in flags.split()]
+    return {"arch": platform.machine(), "cpu": model, "simd": simd, "numpy": np.__version__, "torch": torch.__version__}
+
+
 def fingerprint() -> dict:
     """The numbers the stored reference holds, computed by the plant of today."""
     return {
@@ -73,7 +91,9 @@ if __name__ == "__main__":
     fp = fingerprint()
     if args.write:
         REFERENCE.parent.mkdir(parents=True, exist_ok=True)
-        REFERENCE.write_text(json.dumps(fp, indent=1) + "\n")
+        REFERENCE.write_text(json.dumps({**fp, "machine": machine()}, indent=1) + "\n")
         print(f"wrote {REFERENCE}")
     else:
-        print("matches" if fp == json.loads(REFERENCE.read_text()) else "DIFFERS")
+        stored = json.loads(REFERENCE.read_text())
+        stored.pop("machine", None)
+        print("matches" if fp == stored else "DIFFERS")

@@ -312,8 +312,21 @@ def test_puma_plant_reproduces_its_stored_fingerprint_bit_for_bit():
     import puma_reference
 
     stored = json.loads(puma_reference.REFERENCE.read_text())
+    made_on = stored.pop("machine")
     now = puma_reference.fingerprint()
-    assert {k: now[k] == stored[k] for k in stored} == dict.fromkeys(stored, True)
+    if made_on == puma_reference.machine():
+        assert {k: now[k] == stored[k] for k in stored} == dict.fromkeys(stored, True)
+        return
+    # Another CPU or library build: BLAS and LAPACK may round the last bits otherwise, so
+    # the bits are not comparable; the numbers must still agree far inside any printed digit.
+    import warnings
+
+    warnings.warn(f"the PUMA fingerprint was made on {made_on}; comparing numbers, not bits", stacklevel=1)
+    for key in stored:
+        for field in ("final", "mse"):
+            if field in stored[key]:
+                a, b = torch.tensor(now[key][field]), torch.tensor(stored[key][field])
+                assert ((a - b).abs().max() / b.abs().max()).item() < 1e-9, (key, field)
 
 
 @pytest.mark.parametrize("dof", [3, 6])
