@@ -244,7 +244,7 @@ def exciting_pattern(dt=0.01, dof: int = 3) -> Trajectory:
     training pattern, with peak feedforward under 5 V and speeds about 1 rad/s RMS.
 
     ``dof=6``: 12 s, five harmonics per joint, from the same search over the 160 merged
-    generated subsystems of ``PumaPlant(dof=6).basis()`` (``--dof 6``; see the README
+    generated subsystems of ``PumaPlant(dof=6).basis()`` (``--dof 6``; see docs/results.md
     for its condition numbers), within the joint limits and 8 V.
 
     ``exciting_pattern(plant)``: the PUMA's own pattern for a :class:`felnn.PumaPlant`,
