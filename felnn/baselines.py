@@ -93,7 +93,7 @@ def direct_inverse_learning(
     update = optimizer.basis_updater(list(model.weights))
     q_des, qd_des = trajectory.q.tolist(), trajectory.qd.tolist()
     q = start_measurement(plant, trajectory, feedback, reset)
-    hist = History.for_joints(n)
+    hist = History(n)
     for r in range(repetitions):
         qs, vs = [q], []
         for k in range(n_samples):

@@ -121,7 +121,7 @@ def _run_locked(config: ExperimentConfig, out: Path, resume: bool, progress: boo
         optimizer = make_learning_rule(config, model, train)
         pd = make_feedback(config, plant)
         ctrl = FELController(model, pd, config.feedback_delay)
-        history = History.for_joints(train.n_joints)
+        history = History(train.n_joints)
         start, fixed = 0, {"config": config.to_dict(), "before_test": None}
         if ck is not None:
             model.load_state_dict(ck["model"])

@@ -72,7 +72,7 @@ class History:
 
     @classmethod
     def for_joints(cls, n: int) -> History:
-        """An empty history whose per-joint tensors have shape (0, n)."""
+        """An empty history whose per-joint tensors have shape (0, n): ``History(n)``."""
         return cls(n)
 
     def __len__(self) -> int:

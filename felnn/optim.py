@@ -226,7 +226,8 @@ class FeedbackErrorRule(Optimizer):
 
     def _bound_kernel(self, w: torch.Tensor, group: dict, i: int) -> Callable[[torch.Tensor, float], None]:
         """``update(f, v_fb)`` for one weight vector: the kernel with its arguments
-        looked up once. The default goes through :meth:`_kernel`."""
+        looked up once. The default goes through :meth:`_kernel` (on the parameter itself:
+        :meth:`basis_updater` calls it under ``no_grad``)."""
         kernel = self._kernel
 
         def update(f: torch.Tensor, v: float) -> None:

@@ -382,17 +382,7 @@ def test_a_moved_run_folder_resumes_paths_and_switches_are_not_identity(tmp_path
 def _interrupting_repetition(monkeypatch, at_call: int, action):
     """Run ``action`` as repetition number ``at_call`` (counting every repetition the
     process runs, a one-repetition test evaluation included) starts."""
-    real = learning._Loop.repetition
-    calls = {"n": 0}
-
-    def wrapped(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == at_call:
-            action()
-        return real(*a, **k)
-
-    monkeypatch.setattr(learning._Loop, "repetition", wrapped)
-    return real
+    return _interrupting(monkeypatch, "repetition", at_call, action, module=learning._Loop)
 
 
 def _interrupting(monkeypatch, name: str, at_call: int, action, module=ex):

@@ -164,7 +164,8 @@ class ArmPlant(VoltageArm):
         self._vmax = [x.voltage_limit for x in m]
         # Per joint armature, gain, viscous and Coulomb terms, as floats for the step.
         self._motor_lists = tuple([getattr(x, k) for x in m] for k in ("armature", "gain", "viscous", "coulomb"))
-        self._armature = np.array(self._motor_lists[0])
+        # The same as arrays, made once, for the numpy step and the mass-matrix diagonal.
+        self._motor_arrays = tuple(np.array(x) for x in self._motor_lists)
         self.payload = 0.0
         self._sim = self._new_sim()
         if len(self._sim.movable) != self.dof:
@@ -282,7 +283,7 @@ class ArmPlant(VoltageArm):
             w = [st[1] for st in states]
             u = [cv[i] - visc[i] * w[i] - coul[i] * tanh(w[i] * iw) for i in idx]
             m = np.array(mass(q))
-            m.flat[diagonal] += self._armature
+            m.flat[diagonal] += self._motor_arrays[0]
             r = np.subtract(u, bias(q, w, zero))
             _, x, info = _dposv(m, r)
             if info != 0:  # not positive definite to working precision: the general solve
@@ -299,7 +300,7 @@ class ArmPlant(VoltageArm):
         sim = self._sim
         get_states, mass_matrix, bias = sim.get_states, sim.mass_matrix, sim.bias
         set_torques, step = sim.set_torques, sim.step
-        arm, gain, visc, coul = (np.array(x) for x in self._motor_lists)
+        arm, gain, visc, coul = self._motor_arrays
         cv = gain * np.array(v)
         iw = 1.0 / self.coulomb_width
         zero = [0.0] * self.dof
