@@ -23,6 +23,10 @@ _EXPORTS = {
     "load_urdf": "felnn.plant",
     "JointMotor": "felnn.plant",
     "ArmPlant": "felnn.plant",
+    "BatchedPlant": "felnn.plant",
+    "BatchedPDController": "felnn.control",
+    "SweepConfig": "felnn.sweep",
+    "run_sweep": "felnn.sweep",
     "AblationConfig": "felnn.ablation",
     "BasisInverseDynamics": "felnn.models",
     "ComputedTorque": "felnn.baselines",
@@ -69,6 +73,8 @@ __all__ = [
     "AblationConfig",
     "ArmPlant",
     "BasisInverseDynamics",
+    "BatchedPDController",
+    "BatchedPlant",
     "ComputedTorque",
     "ExperimentConfig",
     "FELController",
@@ -87,6 +93,7 @@ __all__ = [
     "RLSOptimizer",
     "RegressorBasis",
     "RunCallback",
+    "SweepConfig",
     "SymbolicBasis",
     "Table1Basis",
     "Trajectory",
@@ -106,6 +113,7 @@ __all__ = [
     "run",
     "run_ablation",
     "run_experiment",
+    "run_sweep",
     "symbolic_basis",
     "table1_features",
     "test_pattern",
@@ -133,7 +141,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:  # static tools see the real imports
     from felnn.ablation import AblationConfig, run_ablation
     from felnn.baselines import ComputedTorque, direct_inverse_learning
-    from felnn.control import FELController, PDController
+    from felnn.control import BatchedPDController, FELController, PDController
     from felnn.experiments import ExperimentConfig, make_learning_rule, run_experiment
     from felnn.features import table1_features
     from felnn.kinematics import Kinematics
@@ -151,6 +159,7 @@ if TYPE_CHECKING:  # static tools see the real imports
     from felnn.plant import (
         ROBOTS,
         ArmPlant,
+        BatchedPlant,
         JointMotor,
         LinkParams,
         MotorParams,
@@ -160,6 +169,7 @@ if TYPE_CHECKING:  # static tools see the real imports
         load_urdf,
     )
     from felnn.regressor import RegressorBasis, regressor_basis
+    from felnn.sweep import SweepConfig, run_sweep
     from felnn.symbolic import SymbolicBasis, symbolic_basis
     from felnn.trajectory import (
         Trajectory,

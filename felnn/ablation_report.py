@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from felnn.reports import markdown_table
 from felnn.storage import atomic_write_text
 
 if TYPE_CHECKING:
@@ -70,9 +71,9 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
             rows.append(row)
     out = Path(config.logdir)
     tables = {
-        "table.md": _main_table(rows),
-        "rules.md": _rules_table(rows),
-        "generalization.md": _gen_table(config, rows),
+        "table.md": _mainmarkdown_table(rows),
+        "rules.md": _rulesmarkdown_table(rows),
+        "generalization.md": _genmarkdown_table(config, rows),
     }
     for name, text in tables.items():
         atomic_write_text(out / name, text)
@@ -88,14 +89,7 @@ def _recovery_cell(row: dict) -> str:
     return f"{_fmt(row['payload_recovery_2x'], integer=True)} / {_fmt(row['payload_recovery'], integer=True)}"
 
 
-def _table(columns: list[str], body: list[list[str]]) -> str:
-    """A Markdown table: a header row of ``columns``, then one row per list of cells."""
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(cells) + " |" for cells in body]
-    return "\n".join(lines) + "\n"
-
-
-def _main_table(rows: list[dict]) -> str:
+def _mainmarkdown_table(rows: list[dict]) -> str:
     columns = ["condition", "learner", "train MSE / PD", "test MSE / PD", "reps to 10x",
                "payload: reps to 2x / to 1.1x", "ms V_i (V²)", "ms V_f (V²)", "ms V (V²)"]  # fmt: skip
     body = [
@@ -103,10 +97,10 @@ def _main_table(rows: list[dict]) -> str:
          _recovery_cell(r) if r["adapts"] else "n/a (fixed)", _fmt(r["ms_ff"]), _fmt(r["ms_fb"]), _fmt(r["ms_total"])]
         for r in rows
     ]  # fmt: skip
-    return _table(columns, body)
+    return markdown_table(columns, body)
 
 
-def _rules_table(rows: list[dict]) -> str:
+def _rulesmarkdown_table(rows: list[dict]) -> str:
     columns = ["condition", "rule", "reps to 10x", "reps to 100x", "final MSE / PD", "test MSE / PD",
                "payload: reps to 2x / to 1.1x", "weight error"]  # fmt: skip
     body = [
@@ -116,13 +110,13 @@ def _rules_table(rows: list[dict]) -> str:
         for r in rows
         if "weight_rel_error" in r and r["learner"] != "direct_inverse"
     ]  # fmt: skip
-    return _table(columns, body)
+    return markdown_table(columns, body)
 
 
-def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
+def _genmarkdown_table(config: AblationConfig, rows: list[dict]) -> str:
     columns = ["condition", "learner", *(f"{s:g}x speed" for s in config.speeds)]
     body = [[r["condition"], r["learner"], *(_fmt(r["generalization"][str(s)]) for s in config.speeds)] for r in rows]
-    return _table(columns, body)
+    return markdown_table(columns, body)
 
 
 def _plots(config: AblationConfig, rows: list[dict], out: Path) -> list[str]:

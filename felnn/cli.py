@@ -1,4 +1,5 @@
-"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]`` and ``felnn ablate [--quick]``.
+"""Command line: ``felnn run exp1|exp2|exp3|exp4 [options]``, ``felnn sweep exp2 --grid
+tau=1,3,10 --seeds 10`` and ``felnn ablate [--quick]``.
 
 Each prints a readable summary table when it is done (``--json``: the same as JSON, for
 scripts); PyBullet's own prints never reach stdout.
@@ -98,7 +99,69 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--no-cache", action="store_true", help="rerun every job")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
     a.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+
+    s = sub.add_parser("sweep", help="a grid of config fields times seeds, run batched", parents=[debug])
+    s.add_argument("preset", nargs="?", choices=_PRESETS, help="the experiment every point starts from (or --file)")
+    s.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
+                   help="values of any ExperimentConfig field or rule option, e.g. --grid tau=1,3,10 --grid "
+                   "rls.forgetting=0.999,0.9995 (repeatable; the points are the product)")  # fmt: skip
+    s.add_argument("--seeds", type=int, help="seeds per grid cell (default 1)")
+    s.add_argument("--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+                   help="a fixed setting of every point, e.g. --set rule=rls --set repetitions=50 (repeatable)")
+    s.add_argument("--file", help="a sweep file (JSON: experiment, grid, seeds, settings, perturbation, ...)")
+    s.add_argument("--perturbation", type=float,
+                   help="size (rad) of each seed's constant offset of the patterns (default 0: seeds differ only "
+                   "where the config uses them, e.g. the MLP's initialization)")  # fmt: skip
+    s.add_argument("--out", help="output folder (default runs/sweep-<preset>)")
+    s.add_argument("--batch-size", type=int, dest="batch_size", help="at most this many arms per batch (default 1024)")
+    s.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local process pool (default) or Ray tasks (pip install 'felnn[ray]')")  # fmt: skip
+    s.add_argument("--address", help="Ray cluster address (default: a running local instance, or a new one)")
+    s.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    s.add_argument("--no-cache", action="store_true", help="rerun every point")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--json", action="store_true", help="print the cells as JSON instead of a table")
     return p
+
+
+def _sweep(args) -> int:
+    from felnn.config import ExperimentConfig
+    from felnn.sweep import SweepConfig, parse_grid, run_sweep
+
+    try:
+        settings = {ExperimentConfig.canonical_key(k): ExperimentConfig.parse_value(k, v) for k, v in args.set}
+        grid = parse_grid(args.grid)
+        given = {"seeds": args.seeds, "perturbation": args.perturbation, "out": args.out,
+                 "batch_size": args.batch_size}  # fmt: skip
+        if args.file:
+            extra = {**({"experiment": args.preset} if args.preset else {}), **({"grid": grid} if grid else {})}
+            sweep = SweepConfig.from_file(args.file, **given, **extra)
+            if settings:
+                sweep = SweepConfig(**{**sweep.__dict__, "settings": {**sweep.settings, **settings}})
+        else:
+            if args.preset is None:
+                raise _BadInput("felnn sweep needs a preset (exp1 ... exp4) or --file")
+            if not grid:
+                raise _BadInput("felnn sweep needs at least one --grid FIELD=V1,V2,... (or a --file with a grid)")
+            given["out"] = args.out or f"runs/sweep-{args.preset}"
+            sweep = SweepConfig(args.preset, grid, settings=settings, **{k: v for k, v in given.items() if v is not None})
+    except (ValueError, TypeError) as e:
+        raise _BadInput(str(e)) from e
+    try:
+        summary = run_sweep(sweep, backend=args.backend, workers=args.workers, address=args.address,
+                            use_cache=not args.no_cache, progress=not args.quiet)  # fmt: skip
+    except KeyboardInterrupt:
+        print(f"\nfelnn: interrupted; finished points are cached in {Path(sweep.out) / 'points'}", file=sys.stderr)
+        return 130
+    out = Path(sweep.out)
+    if args.json:
+        print(json.dumps(finite_json({"cells": summary["cells"], "points_run": summary["points_run"],
+                                      "points_reused": summary["points_reused"], "outputs": str(out)}), indent=1))  # fmt: skip
+        return 0
+    print((out / "table.md").read_text())
+    print(f"{summary['points_run']} points run in {summary['batches']} batches ({summary['backend']}), "
+          f"{summary['points_reused']} reused from the cache, {summary['wall_s']:.1f} s; outputs in {out}")  # fmt: skip
+    return 0
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -268,7 +331,7 @@ def main(argv=None) -> int:
         print("\nfelnn: interrupted before anything was written", file=sys.stderr)
         return 130
     args = parser.parse_args(argv)
-    handler = {"run": _run, "ablate": _ablate}[args.command]
+    handler = {"run": _run, "ablate": _ablate, "sweep": _sweep}[args.command]
     if getattr(args, "debug", False):
         return handler(args)
     try:

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["FELController", "PDController"]
+__all__ = ["BatchedPDController", "FELController", "PDController"]
 
 _VELOCITY_SOURCES = ("difference", "true")
 
@@ -200,6 +200,89 @@ class PDController:
 
     def load_state_dict(self, state: dict) -> None:
         self._prev = None if state["prev"] is None else list(state["prev"])
+
+
+def _batched_gains(name: str, value, batch: int, n: int) -> torch.Tensor:
+    """A gain as a (B, n) float64 tensor: one number, n numbers (per joint), or a tensor
+    of shape (B,) / (B, 1) (per arm) or (B, n)."""
+    if _is_number(value) or (isinstance(value, (list, tuple)) and len(value) == n and all(map(_is_number, value))):
+        t = torch.tensor(value, dtype=torch.float64).expand(batch, n)
+    elif isinstance(value, torch.Tensor) and value.shape in ((n,), (batch, 1), (batch, n)):
+        t = value.to(torch.float64).expand(batch, n)
+    elif isinstance(value, torch.Tensor) and value.shape == (batch,):
+        t = value.to(torch.float64)[:, None].expand(batch, n)
+    else:
+        shape = tuple(value.shape) if isinstance(value, torch.Tensor) else value
+        raise ValueError(
+            f"{name} must be a number, {n} numbers, or a tensor of shape ({batch},), ({batch}, 1) or ({batch}, {n}); "
+            f"got {shape!r}"
+        )
+    bad = ~(torch.isfinite(t) & (t >= 0) & (t <= MAX_GAIN))
+    if bad.any():
+        b, j = (int(x) for x in bad.nonzero()[0])
+        raise ValueError(
+            f"{name} must be finite, non-negative and at most {MAX_GAIN:g}, got {t[b, j].item()!r} "
+            f"(arm {b}, joint {j + 1})"
+        )
+    return t.contiguous()
+
+
+class BatchedPDController:
+    """Eq. 5 for B arms at once: V_f = Kp (q_d - q) + Kd (qd_d - qd), each arm with its
+    own gains and its own previous measurement (for :class:`felnn.BatchedPlant`).
+
+    Args:
+        kp: Proportional gain (V/rad): a number, one per joint, or a tensor of shape
+            (B,) or (B, 1) (one per arm) or (B, n).
+        kd: Derivative gain (V s/rad), the same forms.
+        dt: Control period (s), for the backward difference.
+        n_joints: Number of joints n.
+        batch: Number of arms B.
+        velocity: ``"difference"`` (of the measured angles) or ``"true"``.
+    """
+
+    def __init__(self, kp, kd, dt: float = 0.01, n_joints: int = 3, batch: int = 1, velocity: str = "difference"):
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch must be a positive integer, got batch={batch!r}")
+        single = PDController(0.0, 0.0, dt, n_joints, velocity)  # validates dt, n_joints, velocity
+        self.dt, self.n_joints, self.velocity, self.batch = single.dt, n_joints, velocity, batch
+        self.kp = _batched_gains("kp", kp, batch, n_joints)
+        self.kd = _batched_gains("kd", kd, batch, n_joints)
+        self._prev: torch.Tensor | None = None
+
+    @classmethod
+    def from_controller(cls, pd: PDController, batch: int) -> BatchedPDController:
+        """B copies of a :class:`PDController` (same gains on every arm)."""
+        return cls(pd.kp, pd.kd, pd.dt, pd.n_joints, batch, pd.velocity)
+
+    def __repr__(self) -> str:
+        return f"BatchedPDController(batch={self.batch}, n_joints={self.n_joints}, dt={self.dt}, velocity={self.velocity!r})"
+
+    def reset(self, q_measured=None) -> None:
+        """Forget the previous measurements ((B, n) or None)."""
+        self._prev = None if q_measured is None else torch.as_tensor(q_measured, dtype=torch.float64).clone()
+
+    def compute(self, q_des: torch.Tensor, qd_des: torch.Tensor, q_meas: torch.Tensor, qd_meas=None) -> torch.Tensor:
+        """Feedback voltage (V), (B, n); desired (n,) or (B, n), measured (B, n)."""
+        if q_meas.shape != (self.batch, self.n_joints):
+            raise ValueError(f"q_measured must have shape ({self.batch}, {self.n_joints}), got {tuple(q_meas.shape)}")
+        if self.velocity == "true":
+            if qd_meas is None:
+                raise ValueError('velocity="true" needs qd_measured')
+            vel = qd_meas
+        else:
+            prev = self._prev if self._prev is not None else q_meas
+            vel = (q_meas - prev) * (1.0 / self.dt)
+        self._prev = q_meas
+        return self.kp * (q_des - q_meas) + self.kd * (qd_des - vel)
+
+    __call__ = compute
+
+    def state_dict(self) -> dict:
+        return {"prev": None if self._prev is None else self._prev.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._prev = None if state["prev"] is None else torch.as_tensor(state["prev"], dtype=torch.float64).clone()
 
 
 class FELController:

@@ -36,10 +36,15 @@ _SERIES = ("mse", "ms_ff", "ms_fb", "ms_total")
 class History:
     """Per-repetition learning record of an n-joint arm.
 
+    A batched run (a :class:`felnn.BatchedPlant` of B arms) records every arm: the
+    per-joint tensors have shape (R, B, n), an arm's rows after it stopped are NaN, and
+    ``stopped_arms`` says why each arm that stopped did.
+
     Attributes:
         n_joints: Number of joints n.
+        batch: None, or the number of arms B of a batched run.
         repetitions: Global repetition index of each row.
-        mse: Mean square of q_d - q per joint (rad^2), shape (R, n).
+        mse: Mean square of q_d - q per joint (rad^2), shape (R, n) or (R, B, n).
         ms_ff: Mean square of V_i (V^2), shape (R, n).
         ms_fb: Mean square of V_f (V^2), shape (R, n).
         ms_total: Mean square of V = V_i + V_f, before saturation (V^2), shape (R, n).
@@ -47,10 +52,13 @@ class History:
             parameter tensors (the model's ``parameters()`` order).
         traces: Full time traces of chosen repetitions: repetition -> dict of
             tensors ``t`` (N,), ``q_desired``, ``q``, ``v_ff``, ``v_fb``, ``v`` (N, n).
-        stopped: Why the run stopped early (divergence), or None.
+        stopped: Why the run stopped early (divergence; in a batched run, of every
+            arm), or None.
+        stopped_arms: Batched runs: arm -> why it stopped (diverged or non-finite).
     """
 
     n_joints: int
+    batch: int | None = None
     repetitions: list[int] = field(default_factory=list)
     mse: torch.Tensor | None = None
     ms_ff: torch.Tensor | None = None
@@ -59,16 +67,20 @@ class History:
     weights: dict[int, list[torch.Tensor]] = field(default_factory=dict)
     traces: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
     stopped: str | None = None
+    stopped_arms: dict[int, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if isinstance(self.n_joints, bool) or not (isinstance(self.n_joints, int) and self.n_joints > 0):
             raise ValueError(f"n_joints must be a positive integer, got {self.n_joints!r}")
+        if self.batch is not None and (isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1):
+            raise ValueError(f"batch must be a positive integer or None, got {self.batch!r}")
+        row = (self.n_joints,) if self.batch is None else (self.batch, self.n_joints)
         for name in _SERIES:
             value = getattr(self, name)
             if value is None:
-                setattr(self, name, torch.zeros(0, self.n_joints, dtype=torch.float64))
-            elif value.ndim != 2 or value.shape[1] != self.n_joints:
-                raise ValueError(f"{name} must have shape (R, {self.n_joints}), got {tuple(value.shape)}")
+                setattr(self, name, torch.zeros(0, *row, dtype=torch.float64))
+            elif value.shape[1:] != row:
+                raise ValueError(f"{name} must have shape (R, {', '.join(map(str, row))}), got {tuple(value.shape)}")
 
     @classmethod
     def for_joints(cls, n: int) -> History:
@@ -79,21 +91,27 @@ class History:
         return len(self.repetitions)
 
     def append(self, rep: int, mse, ms_ff, ms_fb, ms_total) -> None:
-        """Add the row of repetition ``rep``: four sequences of n mean squares."""
+        """Add the row of repetition ``rep``: four sequences of n mean squares ((B, n)
+        tensors in a batched history)."""
         self.repetitions.append(rep)
         for name, row in zip(_SERIES, (mse, ms_ff, ms_fb, ms_total), strict=True):
-            setattr(self, name, torch.cat([getattr(self, name), torch.tensor([row], dtype=torch.float64)]))
+            row = torch.as_tensor(row, dtype=torch.float64).cpu()
+            setattr(self, name, torch.cat([getattr(self, name), row[None]]))
 
     def extend(self, other: History) -> History:
         """Append another history (a later part of the same run) in place."""
-        if other.n_joints != self.n_joints:
-            raise ValueError(f"cannot extend a {self.n_joints}-joint history with a {other.n_joints}-joint one")
+        if other.n_joints != self.n_joints or other.batch != self.batch:
+            raise ValueError(
+                f"cannot extend a {self.n_joints}-joint history (batch {self.batch}) with a {other.n_joints}-joint "
+                f"one (batch {other.batch})"
+            )
         self.repetitions += other.repetitions
         for name in _SERIES:
             setattr(self, name, torch.cat([getattr(self, name), getattr(other, name)]))
         self.weights.update(other.weights)
         self.traces.update(other.traces)
         self.stopped = other.stopped
+        self.stopped_arms.update(other.stopped_arms)
         return self
 
     def state_dict(self) -> dict:
@@ -104,12 +122,16 @@ class History:
             "weights": {int(k): list(v) for k, v in self.weights.items()},
             "traces": {int(k): dict(v) for k, v in self.traces.items()},
             "stopped": self.stopped,
+            "batch": self.batch,
+            "stopped_arms": {int(k): str(v) for k, v in self.stopped_arms.items()},
         }
 
     @classmethod
     def from_state_dict(cls, state: dict) -> History:
         return cls(
-            n_joints=int(state["mse"].shape[1]),
+            n_joints=int(state["mse"].shape[-1]),
+            batch=state.get("batch"),
+            stopped_arms={int(k): v for k, v in state.get("stopped_arms", {}).items()},
             repetitions=list(state["repetitions"]),
             **{name: state[name] for name in _SERIES},
             weights={int(k): list(v) for k, v in state["weights"].items()},
@@ -392,6 +414,174 @@ def _mean_squares(rep: int, done: _Repetition, n_samples: int, params) -> tuple[
     return row, None
 
 
+# ------------------------------------------------------------------ batched runs
+class _BatchedNoFeedforward:
+    def __init__(self, batch: int, n: int, device) -> None:
+        self.zeros = torch.zeros(batch, n, dtype=torch.float64, device=device)
+
+    def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
+        return self.zeros
+
+
+class _BatchedFastBasis:
+    """B basis models: the subsystem outputs along the (shared) trajectory computed
+    once, V_i = W_j f_jk per joint for all learners, and the rule's batched kernel."""
+
+    def __init__(self, model: BasisInverseDynamics, inputs, optimizer, device) -> None:
+        with torch.no_grad():
+            feats = model.features(*inputs)
+        self.rows = [tuple(f[k].to(device) for f in feats) for k in range(inputs[0].shape[0])]
+        self.weights = [w.detach() for w in model.weights]  # views: they see every update
+        self.update = optimizer.batch_updater(list(model.weights)) if optimizer is not None else None
+
+    def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
+        fk = self.rows[k]
+        v_ff = torch.stack([torch.mv(w, f) for f, w in zip(fk, self.weights, strict=True)], -1).to(torch.float64)
+        if self.update is not None:
+            self.update(fk, v_fb.to(self.weights[0].dtype))
+        return v_ff
+
+
+class _BatchedFixed:
+    def __init__(self, model, inputs, device) -> None:
+        with torch.no_grad():
+            self.v_ff = model(*inputs).to(device=device, dtype=torch.float64)  # (N, B, n)
+
+    def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
+        return self.v_ff[k]
+
+
+def _batched_feedforward(model, optimizer, trajectory: Trajectory, batch: int, n: int, device):
+    if model is None:
+        return _BatchedNoFeedforward(batch, n, device)
+    if not isinstance(model, BasisInverseDynamics) or model.batch != batch:
+        raise ValueError(
+            f"a batched plant of {batch} arms needs BasisInverseDynamics(batch={batch}) (or None), got "
+            f"{type(model).__name__}" + (f" with batch={model.batch}" if isinstance(model, BasisInverseDynamics) else "")
+        )
+    if optimizer is not None and not isinstance(optimizer, FeedbackErrorRule):
+        raise ValueError(f"a batched run learns with a rule of the FEL family, got {type(optimizer).__name__}")
+    dtype = model.weights[0].dtype
+    inputs = [x.to(dtype) for x in (trajectory.q, trajectory.qd, trajectory.qdd)]
+    if optimizer is None:
+        return _BatchedFixed(model, inputs, device)
+    return _BatchedFastBasis(model, inputs, optimizer, device)
+
+
+class _BatchedLoop:
+    """One repetition of B arms in lockstep; an arm that diverges stops alone (it is held
+    at rest with V = 0 from then on and its rows are NaN), the others go on."""
+
+    def __init__(self, plant, ctrl: FELController, source, trajectory: Trajectory) -> None:
+        self.plant, self.ctrl, self.source = plant, ctrl, source
+        dev = getattr(plant, "device", torch.device("cpu"))
+        self.q_des, self.qd_des = trajectory.q.to(dev), trajectory.qd.to(dev)
+        self.measure_velocity = plant.measure_velocity if ctrl.needs_velocity else None
+        self.alive = torch.ones(plant.batch, dtype=torch.bool, device=dev)
+        self.delay = [torch.zeros(plant.batch, plant.dof, dtype=torch.float64, device=dev)
+                      for _ in range(ctrl.delay_steps)]  # fmt: skip
+
+    def _stop(self, mask: torch.Tensor, why: str, stopped: dict, k_next: int) -> None:
+        for b in mask.nonzero().flatten().tolist():
+            stopped[b] = why
+        self.alive &= ~mask
+        # Held at the next desired state, at rest: a diverged arm never feeds the
+        # kernel a non-finite state, and its V is 0 from now on.
+        self.plant.reset_arms(mask, self.q_des[k_next], None)
+
+    def repetition(self, rep: int, q: torch.Tensor, qd_m, tracing: bool, stopped: dict):
+        ctrl, source, plant, pd = self.ctrl, self.source, self.plant, self.ctrl.feedback
+        q_des, qd_des, n_samples = self.q_des, self.qd_des, self.q_des.shape[0]
+        zero = torch.zeros_like(q)
+        se, sff, sfb, stot = (torch.zeros_like(q) for _ in range(4))
+        trace = {"q": [], "v_ff": [], "v_fb": [], "v": []} if tracing else None
+        alive_col = self.alive[:, None]
+        for k in range(n_samples):
+            v_fb = pd.compute(q_des[k], qd_des[k], q, qd_m)
+            if self.delay:
+                self.delay.append(v_fb)
+                v_fb = self.delay.pop(0)
+            v_fb = torch.where(alive_col, v_fb, zero)
+            v_ff = source.voltage(k, v_fb)
+            v = v_ff + v_fb
+            e = q_des[k] - q
+            se.addcmul_(e, e)
+            sff.addcmul_(v_ff, v_ff)
+            sfb.addcmul_(v_fb, v_fb)
+            stot.addcmul_(v, v)
+            if tracing:
+                for key, val in (("q", q), ("v_ff", v_ff), ("v_fb", v_fb), ("v", v)):
+                    trace[key].append(val.cpu())
+            v = torch.where(alive_col, v, zero)
+            bad = ~torch.isfinite(v).all(1)
+            k_next = (k + 1) % n_samples
+            if bad.any():
+                self._stop(bad, f"non-finite voltage at repetition {rep}, step {k}", stopped, k_next)
+                alive_col = self.alive[:, None]
+                v = torch.where(alive_col, v, zero)
+            q = plant.step(v)
+            if self.measure_velocity is not None:
+                qd_m = self.measure_velocity()
+            err = (q - q_des[k_next]).abs()
+            diverged = self.alive & ~(err < DIVERGENCE_ERROR).all(1)
+            if diverged.any():
+                self._stop(diverged, f"diverged at repetition {rep}, step {k}", stopped, k_next)
+                alive_col = self.alive[:, None]
+                q = plant.measure()
+                if self.measure_velocity is not None:
+                    qd_m = self.measure_velocity()
+        return (se, sff, sfb, stot), trace, q, qd_m
+
+
+def _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, keep, snapshot_every, start_repetition,
+                 reset, history) -> History:  # fmt: skip
+    batch, n = plant.batch, plant.dof
+    if getattr(ctrl.feedback, "batch", batch) != batch:
+        raise ValueError(f"the feedback controller has batch={ctrl.feedback.batch}, the plant {batch}")
+    source = _batched_feedforward(model, optimizer, trajectory, batch, n, getattr(plant, "device", None))
+    loop = _BatchedLoop(plant, ctrl, source, trajectory)
+    params = list(model.parameters()) if model is not None else []
+    hist = history if history is not None else History(n, batch=batch)
+    if hist.batch != batch:
+        raise ValueError(f"history has batch={hist.batch}, the plant {batch}: it belongs to another run")
+    for b in hist.stopped_arms:
+        loop.alive[b] = False
+    if reset:
+        q = plant.reset(trajectory.q[0], trajectory.qd[0])
+        ctrl.feedback.reset(q)
+    else:
+        q = plant.measure()
+    qd_m = loop.measure_velocity() if loop.measure_velocity is not None else None
+    inv_n = 1.0 / len(trajectory)
+    for r in range(repetitions):
+        rep = start_repetition + r
+        for hook in hooks:
+            hook.on_repetition_start(rep, plant)
+        sums, trace, q, qd_m = loop.repetition(rep, q, qd_m, r in keep, hist.stopped_arms)
+        if params:
+            finite = torch.stack([torch.isfinite(p.detach()).reshape(batch, -1).all(1) for p in params]).all(0)
+            bad = loop.alive & ~finite.to(loop.alive.device)
+            if bad.any():
+                loop._stop(bad, f"non-finite weights after repetition {rep}", hist.stopped_arms, 0)
+        rows = [x * inv_n for x in sums]
+        overflow = loop.alive & ~torch.stack([torch.isfinite(x).all(1) for x in rows]).all(0)
+        if overflow.any():
+            loop._stop(overflow, f"non-finite mean squares at repetition {rep}", hist.stopped_arms, 0)
+        dead = ~loop.alive[:, None]
+        hist.append(rep, *(torch.where(dead, math.nan, x) for x in rows))
+        if params and ((r + 1) % snapshot_every == 0 or r == repetitions - 1 or r == 0):
+            hist.weights[rep] = [p.detach().cpu().clone() for p in params]
+        if trace is not None:
+            hist.traces[rep] = {"t": trajectory.t.clone(), "q_desired": trajectory.q.clone(),
+                                **{key: torch.stack(val) for key, val in trace.items()}}  # fmt: skip
+        for hook in hooks:
+            hook.on_repetition_end(rep, hist)
+        if not loop.alive.any():
+            hist.stopped = f"every arm stopped by repetition {rep}"
+            break
+    return hist
+
+
 def run(
     plant,
     model: nn.Module | None,
@@ -402,8 +592,8 @@ def run(
     writer=None,
     *,
     controller: FELController | None = None,
-    keep_traces: Iterable[int] = (0, -1),
-    snapshot_every: int = 1,
+    keep_traces: Iterable[int] | None = None,
+    snapshot_every: int | None = None,
     start_repetition: int = 0,
     reset: bool = True,
     events: dict[int, Callable] | None = None,
@@ -428,9 +618,11 @@ def run(
         controller: Reuse a :class:`FELController` (its delay line and PD state); by
             default one is made from ``model`` and ``feedback``.
         keep_traces: Repetitions (relative to this call; negative counts from the end)
-            whose full time traces are kept.
+            whose full time traces are kept. Default: the first and last (none for a
+            batched plant).
         snapshot_every: Keep a weight snapshot every this many repetitions (and the
-            first and last).
+            first and last). Default: every repetition (a batched plant: first and
+            last only).
         start_repetition: Global index of this call's first repetition (for resuming).
         reset: Put the plant at the trajectory's start, at rest in the trajectory's
             state, and reset the controller; False continues from the current state.
@@ -443,22 +635,38 @@ def run(
         history: Continue this history (rows are appended to it and it is returned);
             by default a new one.
 
+    A :class:`felnn.BatchedPlant` of B arms runs B learners in lockstep: ``model`` is
+    then ``BasisInverseDynamics(batch=B)`` (or None), ``feedback`` a
+    :class:`felnn.BatchedPDController` and ``optimizer`` a rule of the FEL family
+    stepping all B at once, each learner seeing only its own arm's signals.
+
     Returns:
         A :class:`History`. If the arm diverges (a non-finite angle, or an error above
         ``DIVERGENCE_ERROR`` rad) the run stops at the end of that step and
-        ``History.stopped`` says why.
+        ``History.stopped`` says why. A batched run stops only the arm that diverged
+        (``History.stopped_arms``); its per-joint tensors are (R, B, n).
     """
+    batched = getattr(plant, "batch", None) is not None
+    if keep_traces is None:
+        keep_traces = () if batched else (0, -1)
+    if snapshot_every is None:
+        snapshot_every = repetitions if batched and isinstance(repetitions, int) and repetitions > 0 else 1
     keep_traces = tuple(keep_traces)  # read twice below: an iterator must not be used up by the check
     _check_run_arguments(model, optimizer, trajectory, repetitions, keep_traces, start_repetition, reset, events,
                          fast, progress, callbacks, history)  # fmt: skip
     n = getattr(plant, "dof", trajectory.n_joints)
     ctrl = controller if controller is not None else FELController(model, feedback)
     _check_parts(plant, ctrl, trajectory, n, snapshot_every)
+    if batched and writer is not None:
+        raise ValueError("writer: a batched run has no TensorBoard logging; log from its History, or use felnn sweep")
     hooks = [*([_Events(events)] if events else []), *([_TensorBoard(writer, model)] if writer is not None else []),
              *([_Progress(progress)] if progress is not None else []), *callbacks]  # fmt: skip
+    keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
+    if batched:
+        return _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, keep, snapshot_every,
+                            start_repetition, reset, history)  # fmt: skip
     loop = _Loop(plant, ctrl, _feedforward(model, optimizer, trajectory, n, fast), trajectory, n)
     params = list(model.parameters()) if model is not None else []
-    keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
     hist = history if history is not None else History(n)
     q = start_measurement(plant, trajectory, ctrl, reset)
     qd_m = loop.measure_velocity().tolist() if loop.measure_velocity is not None else None

@@ -72,16 +72,24 @@ class BasisInverseDynamics(nn.Module):
         dtype: Weight dtype; float64 by default so that learned weights can be compared
             with the true coefficients to many digits.
 
+        batch: None (one model), or B: B independent models in one, for a
+            :class:`felnn.BatchedPlant` (each learner b has its own row of weights).
+
     Attributes:
         weights: One parameter vector per joint, shapes (sizes[j],), in volts per unit
-            of the subsystem output.
+            of the subsystem output; (B, sizes[j]) with ``batch=B``.
     """
 
-    def __init__(self, basis: Callable | None = None, dtype: torch.dtype = torch.float64) -> None:
+    def __init__(self, basis: Callable | None = None, dtype: torch.dtype = torch.float64, *,
+                 batch: int | None = None) -> None:  # fmt: skip
         super().__init__()
+        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+            raise ValueError(f"batch must be a positive integer or None, got batch={batch!r}")
         self.basis = basis if basis is not None else Table1Basis()
         self.sizes = tuple(int(s) for s in self.basis.sizes)
-        self.weights = nn.ParameterList([nn.Parameter(torch.zeros(s, dtype=dtype)) for s in self.sizes])
+        self.batch = batch
+        lead = () if batch is None else (batch,)
+        self.weights = nn.ParameterList([nn.Parameter(torch.zeros(*lead, s, dtype=dtype)) for s in self.sizes])
 
     @property
     def n_joints(self) -> int:
@@ -94,8 +102,12 @@ class BasisInverseDynamics(nn.Module):
         return tuple(f.to(dtype) for f in self.basis(q_d.to(dtype), qd_d.to(dtype), qdd_d.to(dtype)))
 
     def forward_features(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
-        """V_i from precomputed subsystem outputs; shape (..., n)."""
-        return torch.stack([f @ w for f, w in zip(features, self.weights, strict=True)], dim=-1)
+        """V_i from precomputed subsystem outputs; shape (..., n), or (..., B, n) for a
+        batch of B models (features (..., sizes[j]) shared by all, or (..., B, sizes[j]))."""
+        if self.batch is None:
+            return torch.stack([f @ w for f, w in zip(features, self.weights, strict=True)], dim=-1)
+        return torch.stack([(f.unsqueeze(-2) if f.shape[-2:-1] != (self.batch,) else f).mul(w).sum(-1)
+                            for f, w in zip(features, self.weights, strict=True)], dim=-1)  # fmt: skip
 
     def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
         """Feedforward voltage V_i (V), shape (..., n)."""
@@ -107,7 +119,10 @@ class BasisInverseDynamics(nn.Module):
 
         Inputs have shape (N, n); returns one (sizes[j],) tensor per joint, in volts.
         """
-        return tuple((f * w).abs().mean(0) for f, w in zip(self.features(q_d, qd_d, qdd_d), self.weights, strict=True))
+        feats = self.features(q_d, qd_d, qdd_d)
+        if self.batch is not None:  # (B, sizes[j]) per joint
+            feats = [f.unsqueeze(-2) for f in feats]
+        return tuple((f * w).abs().mean(0) for f, w in zip(feats, self.weights, strict=True))
 
     @torch.no_grad()
     def subsystem_scales(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -135,6 +150,11 @@ class BasisInverseDynamics(nn.Module):
             features: One sample's subsystem outputs, shapes (sizes[j],).
             v_fb: Feedback voltage (V), n numbers.
         """
+        if self.batch is not None:  # v_fb (B, n): learner b's own voltages
+            v_fb = torch.as_tensor(v_fb, dtype=self.weights[0].dtype)
+            for j, (f, w) in enumerate(zip(features, self.weights, strict=True)):
+                w.grad = (f * (-v_fb[:, j : j + 1])).expand_as(w).clone()
+            return
         v = v_fb.tolist() if isinstance(v_fb, torch.Tensor) else list(v_fb)
         for f, w, vj in zip(features, self.weights, v, strict=True):
             w.grad = f * (-vj)

@@ -54,7 +54,9 @@ __all__ = [
     "fel_backward",
     "make_optimizer",
     "nlms",
+    "nlms_batched",
     "rls",
+    "rls_batched",
 ]
 
 
@@ -63,6 +65,10 @@ def fel_backward(v_i: torch.Tensor, v_fb: torch.Tensor) -> None:
     if v_i.shape != v_fb.shape:
         raise ValueError(f"v_i and v_fb must have the same shape, got {tuple(v_i.shape)} and {tuple(v_fb.shape)}")
     v_i.backward(-v_fb.to(v_i.dtype))
+
+
+def _positive_finite(v: float) -> bool:
+    return math.isfinite(v) and v > 0
 
 
 def _positive(name: str, value) -> None:
@@ -82,10 +88,18 @@ def _check_per_param(name: str, values, params: Sequence[torch.Tensor]) -> None:
         raise ValueError(f"{name} has {len(values)} entries for {len(params)} parameters")
     for i, (t, p) in enumerate(zip(values, params, strict=True)):
         t = torch.as_tensor(t)
-        if t.shape != p.shape and t.numel() != 1:
+        if t.shape != p.shape and t.numel() != 1 and not _broadcasts(t.shape, p.shape):
             raise ValueError(f"{name}[{i}] has shape {tuple(t.shape)}, parameter has {tuple(p.shape)}")
         if not (torch.isfinite(t).all() and (t > 0).all()):
             raise ValueError(f"Invalid {name}[{i}]: {t.tolist()!r} (all must be positive)")
+
+
+def _broadcasts(shape, target) -> bool:
+    """Whether ``shape`` broadcasts to ``target`` (a per-joint value over a batch of learners)."""
+    try:
+        return torch.broadcast_shapes(shape, target) == target
+    except RuntimeError:
+        return False
 
 
 def _as_tensors(values, name: str = "tau"):
@@ -110,14 +124,17 @@ def fel(param: torch.Tensor, grad: torch.Tensor, *, alpha: float | None, tau: to
     Args:
         param: The weights (updated in place).
         grad: -f V_f, shaped like ``param``.
-        alpha: -dt / tau for one float tau; None when ``tau`` is given.
+        alpha: -dt / tau for one float tau; None when ``tau`` is given; or a tensor
+            broadcastable to ``param`` (one -dt / tau per learner of a batch).
         tau: Per-weight time constants (s), shaped like ``param``; then the step is
             ``-dt`` times ``grad / tau``, with ``alpha`` then -dt.
         scale_sq: s^2 per weight for the normalized rule, or None.
     """
     if scale_sq is not None:
         grad = grad.div(scale_sq)
-    if tau is None:
+    if isinstance(alpha, torch.Tensor):  # one step size per learner of a batch
+        param.addcmul_(grad, alpha)
+    elif tau is None:
         param.add_(grad, alpha=alpha)
     else:
         param.addcdiv_(grad, tau, value=alpha)
@@ -150,6 +167,71 @@ def rls(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, informat
     if scale_sq is not None:
         du = du.div_(s)
     param.sub_(du)
+
+
+def nlms_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, *, mu, eps,
+                 scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+    """:func:`nlms` for B weight vectors at once: ``param``, ``grad`` (B, m), ``feature``
+    (B, m) or (m,); ``mu`` and ``eps`` a float or a (B, 1) tensor, one per learner."""
+    weighted = feature if scale_sq is None else feature / scale_sq
+    energy = (feature * weighted).sum(-1, keepdim=True)
+    denominator = eps + energy
+    if scale_sq is not None:
+        grad = grad.div(scale_sq)
+    # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0.
+    step = torch.where(denominator == 0.0, 0.0, -mu / torch.where(denominator == 0.0, 1.0, denominator))
+    param.addcmul_(grad, step)
+
+
+def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, information: torch.Tensor, *,
+                forgetting, delta, regularized: bool, scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+    """:func:`rls` for B weight vectors at once: ``param``, ``grad`` (B, m), ``feature``
+    (B, m) or (m,), ``information`` (B, m, m); ``forgetting`` and ``delta`` a float or a
+    (B, 1) tensor, one per learner."""
+    if scale_sq is None:
+        z, g = feature, grad
+    else:
+        s = scale_sq.sqrt()
+        z, g = feature / s, grad / s
+    z = z.expand_as(param)
+    lam = forgetting if isinstance(forgetting, float) else forgetting[:, :, None]
+    information.mul_(lam).add_(z[:, :, None] * z[:, None, :])
+    if regularized:
+        ridge = (1.0 - forgetting) / delta
+        if isinstance(ridge, float):
+            if ridge:
+                information.diagonal(dim1=-2, dim2=-1).add_(ridge)
+        else:
+            information.diagonal(dim1=-2, dim2=-1).add_(ridge)
+    du = torch.linalg.solve(information, g.unsqueeze(-1)).squeeze(-1)
+    if scale_sq is not None:
+        du = du.div_(s)
+    param.sub_(du)
+
+
+def _per_learner(name: str, value, params: Sequence[torch.Tensor], check: Callable[[float], bool], rule: str):
+    """Validate a hyperparameter that is a number, or one number per learner of a batch
+    (a 1-D tensor of length B for parameters of shape (B, m))."""
+    if isinstance(value, torch.Tensor):
+        if value.ndim != 1 or not params or any(p.ndim != 2 or p.shape[0] != value.shape[0] for p in params):
+            shapes = [tuple(p.shape) for p in params]
+            raise ValueError(
+                f"Invalid {name}: a tensor of shape {tuple(value.shape)} must be 1-D with one value per learner, "
+                f"for parameters of shape (B, m); got parameters of shapes {shapes}"
+            )
+        bad = [v for v in value.tolist() if not check(v)]
+        if bad:
+            raise ValueError(f"Invalid {name}: {bad[0]!r} ({rule})")
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not check(value):
+        raise ValueError(f"Invalid {name}: {value!r} ({rule})")
+
+
+def _column(value, p: torch.Tensor):
+    """A per-learner tensor as a (B, 1) column in ``p``'s dtype; a number as a float."""
+    if isinstance(value, torch.Tensor):
+        return value.to(dtype=p.dtype, device=p.device).reshape(-1, 1)
+    return float(value)
 
 
 # ------------------------------------------------------------------ the family
@@ -262,6 +344,36 @@ class FeedbackErrorRule(Optimizer):
 
         return update
 
+    def batch_updater(
+        self, weights: Sequence[torch.Tensor]
+    ) -> Callable[[Sequence[torch.Tensor], torch.Tensor], None]:
+        """The fast path for B learners at once (a batched basis model).
+
+        Returns ``update(features, v_fb)``: for each joint j, learner b's weights
+        ``weights[j][b]`` take exactly this rule's step with its own feedback voltage
+        ``v_fb[b, j]`` and regressor ``features[j]`` ((m,), shared by all learners, or
+        (B, m)); no learner sees another's signals.
+
+        Args:
+            weights: The model's weight matrices, shapes (B, sizes[j]), all in this
+                optimizer.
+        """
+        where = {id(p): (g, i) for g in self.param_groups for i, p in enumerate(g["params"])}
+        for w in weights:
+            if id(w) not in where:
+                raise ValueError("every weight matrix must belong to this optimizer")
+            if w.ndim != 2:
+                raise ValueError(f"batch_updater needs weights of shape (B, m), got {tuple(w.shape)}")
+        bound = [(w, *where[id(w)]) for w in weights]
+        kernel = self._kernel
+
+        def update(features: Sequence[torch.Tensor], v_fb: torch.Tensor) -> None:
+            with torch.no_grad():
+                for j, ((w, group, i), f) in enumerate(zip(bound, features, strict=True)):
+                    kernel(w, f * (-v_fb[:, j : j + 1]), f, group, i)
+
+        return update
+
 
 class FELOptimizer(FeedbackErrorRule):
     """Feedback-error learning: w <- w - (dt / tau) * grad / s^2, with grad = -f V_f.
@@ -269,7 +381,8 @@ class FELOptimizer(FeedbackErrorRule):
     Args:
         params: Parameters or parameter groups.
         tau: Time constant (s). A float, or one tensor per parameter (same shape as the
-            parameter, or a single number), as in Table 2.
+            parameter, or a single number), as in Table 2; for batched parameters
+            (B, m), also a 1-D tensor of B time constants, one per learner.
         dt: Control period (s), the Euler step of Eq. 2.
         scales: Optional subsystem sizes s, one positive tensor per parameter (the
             ``"normalized"`` rule); None is the paper's rule. With all s = 1 the step is
@@ -283,16 +396,20 @@ class FELOptimizer(FeedbackErrorRule):
 
     def __init__(self, params: Iterable, tau=1000.0, dt: float = 0.01, scales=None) -> None:
         _positive("control period dt", dt)
-        super().__init__(params, {"tau": _as_tensors(tau), "dt": float(dt), "scales": _as_tensors(scales, "scales")})
+        tau = tau if isinstance(tau, torch.Tensor) and tau.ndim == 1 else _as_tensors(tau)
+        super().__init__(params, {"tau": tau, "dt": float(dt), "scales": _as_tensors(scales, "scales")})
 
     def add_param_group(self, param_group: dict) -> None:
-        if "tau" in param_group:
+        if "tau" in param_group and not isinstance(param_group["tau"], torch.Tensor):
             param_group["tau"] = _as_tensors(param_group["tau"])
         super().add_param_group(param_group)
 
     def _check_group(self, group: dict) -> None:
         _positive("control period dt", group["dt"])
-        _check_per_param("time constant tau", group["tau"], group["params"])
+        if isinstance(group["tau"], torch.Tensor):
+            _per_learner("time constant tau", group["tau"], group["params"], _positive_finite, "must be positive")
+        else:
+            _check_per_param("time constant tau", group["tau"], group["params"])
         super()._check_group(group)
 
     def _arguments(self, p, group, i) -> dict:
@@ -300,12 +417,17 @@ class FELOptimizer(FeedbackErrorRule):
         scale_sq = self._scale_sq(p, group, i)
         if isinstance(tau, (int, float)):
             return {"alpha": -dt / tau, "tau": None, "scale_sq": scale_sq}
+        if isinstance(tau, torch.Tensor):  # one tau per learner of a batch
+            alpha = self._per_param("alpha", p, (-dt / tau.to(torch.float64)).reshape(-1, 1))
+            return {"alpha": alpha, "tau": None, "scale_sq": scale_sq}
         return {"alpha": -dt, "tau": self._per_param("tau", p, tau[i]), "scale_sq": scale_sq}
 
     def _kernel(self, p, grad, f, group, i) -> None:
         fel(p, grad, **self._arguments(p, group, i))
 
     def _bound_kernel(self, w, group, i):
+        if isinstance(group["tau"], torch.Tensor):
+            return super()._bound_kernel(w, group, i)
         # State is keyed by the parameter itself (so it lands in state_dict()); the
         # update goes to a detached view, which shares its storage.
         args = self._arguments(w, group, i)
@@ -338,6 +460,8 @@ class NLMSOptimizer(FeedbackErrorRule):
         mu: Step size per control period, dimensionless; the error is corrected with a
             time constant of about dt / mu when the regressor is steady.
         eps: Regularizer of the normalization, in units of ||f / s||^2.
+        (For parameters of shape (B, m), a batch of B learners one per row, ``mu`` and
+        ``eps`` may also be 1-D tensors of B values.)
         scales: Optional subsystem sizes, one positive tensor per parameter.
     """
 
@@ -348,14 +472,18 @@ class NLMSOptimizer(FeedbackErrorRule):
         super().__init__(params, {"mu": mu, "eps": eps, "scales": _as_tensors(scales, "scales")})
 
     def _check_group(self, group: dict) -> None:
-        _positive("step size mu", group["mu"])
-        eps = group["eps"]
-        if isinstance(eps, bool) or not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
-            raise ValueError(f"Invalid regularizer eps: {eps!r} (must be non-negative)")
+        params = group["params"]
+        _per_learner("step size mu", group["mu"], params, _positive_finite, "must be a positive number")
+        _per_learner("regularizer eps", group["eps"], params, lambda v: math.isfinite(v) and v >= 0,
+                     "must be non-negative")  # fmt: skip
         super()._check_group(group)
 
     def _kernel(self, p, grad, f, group, i) -> None:
-        nlms(p, grad, f, mu=group["mu"], eps=group["eps"], scale_sq=self._scale_sq(p, group, i))
+        scale_sq = self._scale_sq(p, group, i)
+        if p.ndim == 2:  # a batch of learners, one per row
+            nlms_batched(p, grad, f, mu=_column(group["mu"], p), eps=_column(group["eps"], p), scale_sq=scale_sq)
+        else:
+            nlms(p, grad, f, mu=group["mu"], eps=group["eps"], scale_sq=scale_sq)
 
 
 class RLSOptimizer(FeedbackErrorRule):
@@ -383,8 +511,9 @@ class RLSOptimizer(FeedbackErrorRule):
         regularized: Forget towards the prior (default) or plainly.
         scales: Optional subsystem sizes, one positive tensor per parameter.
 
-    Per-parameter state: ``state[p]["R"]``, the information matrix, shape (m, m);
-    :meth:`covariance` gives P = R^-1.
+    Per-parameter state: ``state[p]["R"]``, the information matrix, shape (m, m), or
+    (B, m, m) for a batch of learners (parameters (B, m), one per row; ``forgetting``
+    and ``delta`` may then be 1-D tensors of B values); :meth:`covariance` gives P = R^-1.
     """
 
     rule = "rls"
@@ -400,10 +529,9 @@ class RLSOptimizer(FeedbackErrorRule):
         super().__init__(params, defaults)
 
     def _check_group(self, group: dict) -> None:
-        lam = group["forgetting"]
-        if isinstance(lam, bool) or not (isinstance(lam, (int, float)) and 0 < lam <= 1):
-            raise ValueError(f"Invalid forgetting factor: {lam!r} (must be in (0, 1])")
-        _positive("prior covariance delta", group["delta"])
+        params = group["params"]
+        _per_learner("forgetting factor", group["forgetting"], params, lambda v: 0 < v <= 1, "must be in (0, 1]")
+        _per_learner("prior covariance delta", group["delta"], params, _positive_finite, "must be a positive number")
         if not isinstance(group["regularized"], bool):
             raise ValueError(f"Invalid regularized: {group['regularized']!r} (must be True or False)")
         super()._check_group(group)
@@ -411,7 +539,14 @@ class RLSOptimizer(FeedbackErrorRule):
     def _information(self, p, group) -> torch.Tensor:
         state = self.state[p]
         if "R" not in state:
-            state["R"] = torch.eye(p.numel(), dtype=p.dtype, device=p.device) / group["delta"]
+            m = p.shape[-1]
+            eye = torch.eye(m, dtype=p.dtype, device=p.device)
+            if p.ndim == 2:  # one information matrix per learner: (B, m, m)
+                delta = _column(group["delta"], p)
+                delta = delta[:, :, None] if isinstance(delta, torch.Tensor) else delta
+                state["R"] = eye.expand(p.shape[0], m, m) / delta
+            else:
+                state["R"] = eye / group["delta"]
         return state["R"]
 
     def covariance(self, p: torch.Tensor) -> torch.Tensor:
@@ -420,8 +555,16 @@ class RLSOptimizer(FeedbackErrorRule):
         return torch.linalg.inv(self._information(p, group))
 
     def _kernel(self, p, grad, f, group, i) -> None:
+        if p.ndim == 2:  # a batch of learners, one per row
+            rls_batched(p, grad, f, self._information(p, group), forgetting=_column(group["forgetting"], p),
+                        delta=_column(group["delta"], p), regularized=group["regularized"],
+                        scale_sq=self._scale_sq(p, group, i))  # fmt: skip
+            return
         if p.ndim != 1:
-            raise ValueError(f"RLSOptimizer works on weight vectors, got a parameter of shape {tuple(p.shape)}")
+            raise ValueError(
+                f"RLSOptimizer works on weight vectors (m,) or batches of them (B, m), got a parameter of shape "
+                f"{tuple(p.shape)}"
+            )
         rls(p, grad, f, self._information(p, group), forgetting=group["forgetting"], delta=group["delta"],
             regularized=group["regularized"], scale_sq=self._scale_sq(p, group, i))  # fmt: skip
 
@@ -445,6 +588,7 @@ def make_optimizer(rule: str, params: Iterable, **kwargs) -> FeedbackErrorRule:
     if rule == "normalized":
         if kwargs.get("scales") is None:
             raise ValueError("the 'normalized' rule needs scales (see BasisInverseDynamics.subsystem_scales)")
-        if not isinstance(kwargs.get("tau", 1.0), (int, float)):
-            raise ValueError(f"the 'normalized' rule takes one common tau, got {kwargs['tau']!r}")
+        tau = kwargs.get("tau", 1.0)
+        if not isinstance(tau, (int, float)) and not (isinstance(tau, torch.Tensor) and tau.ndim == 1):
+            raise ValueError(f"the 'normalized' rule takes one common tau (or one per learner of a batch), got {tau!r}")
     return RULES[rule](params, **kwargs)

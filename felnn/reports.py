@@ -7,6 +7,7 @@ from __future__ import annotations
 __all__ = [
     "RECOVERY_FACTOR",
     "first_at_or_below",
+    "markdown_table",
     "recovery",
     "relative_weight_error",
     "weight_report",
@@ -63,3 +64,10 @@ def recovery(mse2: list[float], at: int) -> dict:
         "repetitions_to_recover": recovered,
         "recovery_threshold": f"joint-2 MSE back within {RECOVERY_FACTOR:g}x of the repetition before the payload",
     }
+
+
+def markdown_table(columns: list[str], body: list[list[str]]) -> str:
+    """A Markdown table: a header row of ``columns``, then one row per list of cells."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in body]
+    return "\n".join(lines) + "\n"

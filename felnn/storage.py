@@ -42,7 +42,9 @@ __all__ = [
     "finite_json",
     "load_checkpoint",
     "previous_checkpoint",
+    "read_sealed_json",
     "save_checkpoint",
+    "write_sealed_json",
 ]
 
 #: Version of the checkpoint layout; a file of another version is refused.
@@ -154,6 +156,37 @@ def finite_json(value):
 def atomic_write_json(path: str | Path, value, indent: int | None = 1) -> Path:
     """Write ``value`` as strict JSON (non-finite floats become null), atomically."""
     return atomic_write_text(path, json.dumps(finite_json(value), indent=indent, allow_nan=False))
+
+
+def _sealed_digest(value: dict) -> str:
+    body = {k: v for k, v in value.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+def write_sealed_json(path: str | Path, value: dict) -> Path:
+    """Write a JSON object atomically with a SHA-256 of its canonical form in its
+    ``"sha256"`` field (non-finite numbers become null), for :func:`read_sealed_json`."""
+    body = finite_json(value)
+    return atomic_write_json(path, {**body, "sha256": _sealed_digest(body)}, indent=None)
+
+
+def read_sealed_json(path: str | Path, what: str = "cache entry") -> dict | None:
+    """The object :func:`write_sealed_json` wrote, without its digest; None if the file
+    is missing, and None with a warning (naming ``what`` and the path) if it is
+    unreadable, not an object, or fails its checksum (damaged or edited)."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        warnings.warn(f"{what} {path} is unreadable ({e}); recomputing it", stacklevel=2)
+        return None
+    if not isinstance(data, dict) or data.get("sha256") != _sealed_digest(data):
+        warnings.warn(f"{what} {path} fails its checksum (damaged); recomputing it", stacklevel=2)
+        return None
+    data.pop("sha256")
+    return data
 
 
 def atomic_savefig(fig, path: str | Path, **kwargs) -> Path:

@@ -8,6 +8,7 @@ computed-torque baseline and reports read ``inverse_dynamics`` or ``true_weights
 from felnn.plant.arm import ArmBody, ArmJoint, ArmModel, URDFError, load_urdf
 from felnn.plant.arm_plant import ROBOTS, ArmPlant, JointMotor
 from felnn.plant.basis_weights import symbolic_true_weights
+from felnn.plant.batched import BatchedPlant
 from felnn.plant.params import LinkParams, MotorParams, Puma260Params
 from felnn.plant.puma import MAX_JOINT_SPEED, MAX_PAYLOAD, PAPER_PAYLOAD, PumaPlant
 
@@ -20,6 +21,7 @@ __all__ = [
     "ArmJoint",
     "ArmModel",
     "ArmPlant",
+    "BatchedPlant",
     "JointMotor",
     "LinkParams",
     "MotorParams",

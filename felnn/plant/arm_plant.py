@@ -195,6 +195,17 @@ class ArmPlant(VoltageArm):
         """The arm description carrying ``mass`` (kg) at the last joint's frame origin."""
         return self._nominal.with_payload(mass) if mass else self._nominal
 
+    def description_with_payload(self, mass: float):
+        """The arm's inertial description (what :attr:`chain` would be) carrying a
+        payload of ``mass`` kg, without changing the plant: ground truth, for
+        :class:`felnn.BatchedPlant` and reports."""
+        return self._with_payload(float(mass))
+
+    @property
+    def gravity(self) -> float:
+        """Gravitational acceleration along -z of the base (m/s^2)."""
+        return self._nominal.gravity
+
     @classmethod
     def preset(cls, name: str, **kwargs) -> ArmPlant:
         """A named robot of :data:`ROBOTS` (``"iiwa"``, ``"panda"``), URDF from pybullet_data."""

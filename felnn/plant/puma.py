@@ -121,6 +121,11 @@ class PumaPlant(ArmPlant):
         self._chain = puma260_chain(self.params, mass, self._dof)
         return self._arm_of(self._chain)
 
+    def description_with_payload(self, mass: float):
+        """The chain (:attr:`chain`) carrying a payload of ``mass`` kg at the hand,
+        without changing the plant."""
+        return puma260_chain(self.params, float(mass), self._dof)
+
     def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
         """Attach a point mass (kg) at the hand, while running. Replaces any payload."""
         super().attach_payload(mass)

@@ -1,0 +1,104 @@
+"""Small C kernels beside the torch code, compiled on first use and cached.
+
+The batched engine's inner loops (one control period of B arms, one learning step of
+B learners) are many tiny operations per arm: in torch each is a kernel launch over
+the batch, and the launches, not the arithmetic, bound the speed. Here they are plain
+C loops with the arm index innermost, which the compiler vectorizes across arms.
+
+:func:`load` compiles ``<name>.c`` of this folder with the system C compiler (``cc``,
+or ``$CC``) into the per-user cache (``felnn.storage.cache_dir("native")``), named by a
+hash of the source, the flags and the CPU, written atomically, and loads it with
+ctypes. Without a compiler, or with ``FELNN_NATIVE=0``, it returns None and the callers
+take their torch path (same numbers to rounding, slower on CPU).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from felnn import storage
+
+__all__ = ["NATIVE_ENV", "as_pointer", "available", "load"]
+
+#: Set to ``0`` to never compile or load a kernel (the torch paths are then used).
+NATIVE_ENV = "FELNN_NATIVE"
+
+_HERE = Path(__file__).parent
+# -march=native: the library is keyed by the CPU it was built on (below), so a cache
+# shared between machines never serves one CPU's code to another. libmvec gives the
+# arm loops vectorized sin, cos and tanh without -ffast-math (which would drop NaN).
+_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-fPIC", "-shared"]
+_LIBMVEC = ["-DFELNN_LIBMVEC", "-lmvec"]
+
+
+def _cpu_signature() -> str:
+    text = platform.machine() + platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "model name", "Features", "CPU part")):
+                    text += line
+                    if line.startswith(("flags", "Features")):
+                        break
+    except OSError:
+        pass
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def available() -> bool:
+    """Whether native kernels may be used here (``FELNN_NATIVE`` not ``0`` and a C compiler)."""
+    if os.environ.get(NATIVE_ENV, "1").strip() in ("0", "false", "no", "off"):
+        return False
+    return shutil.which(os.environ.get("CC", "cc")) is not None
+
+
+def _compile(source: Path, target: Path) -> bool:
+    cc = os.environ.get("CC", "cc")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / target.name
+        for extra in (_LIBMVEC, []):
+            # libmvec is glibc's; elsewhere (musl, macOS) the scalar libm is used.
+            cmd = [cc, *_FLAGS, str(source), "-o", str(out), *extra, "-lm"]
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode == 0:
+                storage.atomic_write_bytes(target, out.read_bytes())
+                return True
+        warnings.warn(f"could not compile {source.name} ({' '.join(cmd)}): {done.stderr.strip()[:500]}", stacklevel=3)
+        return False
+
+
+@cache
+def load(name: str) -> ctypes.CDLL | None:
+    """The compiled kernel library ``name`` (``felnn/native/<name>.c``), or None when
+    native kernels are unavailable (see the module docstring)."""
+    if not available():
+        return None
+    source = _HERE / f"{name}.c"
+    key = hashlib.sha256(source.read_bytes() + " ".join(_FLAGS + _LIBMVEC).encode() + _cpu_signature().encode())
+    target = storage.cache_dir("native") / f"{name}-{key.hexdigest()[:16]}.so"
+    if not target.exists() and not _compile(source, target):
+        return None
+    try:
+        return ctypes.CDLL(str(target))
+    except OSError as e:
+        warnings.warn(f"could not load {target}: {e}; using the torch path", stacklevel=2)
+        return None
+
+
+def as_pointer(array: np.ndarray, dtype=np.float64) -> int:
+    """The address of a C-contiguous numpy array of ``dtype``, for a kernel argument
+    (the caller keeps the array alive over the call)."""
+    if array.dtype != dtype or not array.flags.c_contiguous:
+        raise ValueError(f"native kernels need C-contiguous {np.dtype(dtype).name} arrays, got {array.dtype}")
+    return array.ctypes.data
