@@ -106,8 +106,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="values of any ExperimentConfig field or rule option, e.g. --grid tau=1,3,10 --grid "
                    "rls.forgetting=0.999,0.9995 (repeatable; the points are the product)")  # fmt: skip
     s.add_argument("--seeds", type=int, help="seeds per grid cell (default 1)")
-    s.add_argument("--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
-                   help="a fixed setting of every point, e.g. --set rule=rls --set repetitions=50 (repeatable)")
+    s.add_argument(
+        "--set",
+        type=_setting,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a fixed setting of every point, e.g. --set rule=rls --set repetitions=50 (repeatable)",
+    )
     s.add_argument("--file", help="a sweep file (JSON: experiment, grid, seeds, settings, perturbation, ...)")
     s.add_argument("--perturbation", type=float,
                    help="size (rad) of each seed's constant offset of the patterns (default 0: seeds differ only "
@@ -144,7 +150,9 @@ def _sweep(args) -> int:
             if not grid:
                 raise _BadInput("felnn sweep needs at least one --grid FIELD=V1,V2,... (or a --file with a grid)")
             given["out"] = args.out or f"runs/sweep-{args.preset}"
-            sweep = SweepConfig(args.preset, grid, settings=settings, **{k: v for k, v in given.items() if v is not None})
+            sweep = SweepConfig(
+                args.preset, grid, settings=settings, **{k: v for k, v in given.items() if v is not None}
+            )
     except (ValueError, TypeError) as e:
         raise _BadInput(str(e)) from e
     try:

@@ -204,18 +204,17 @@ class PDController:
 
 def _batched_gains(name: str, value, batch: int, n: int) -> torch.Tensor:
     """A gain as a (B, n) float64 tensor: one number, n numbers (per joint), or a tensor
-    of shape (B,) / (B, 1) (per arm) or (B, n)."""
+    of shape (B, 1) (per arm) or (B, n). A (B,) tensor is refused: with B = n it would
+    read as one gain per joint."""
     if _is_number(value) or (isinstance(value, (list, tuple)) and len(value) == n and all(map(_is_number, value))):
         t = torch.tensor(value, dtype=torch.float64).expand(batch, n)
     elif isinstance(value, torch.Tensor) and value.shape in ((n,), (batch, 1), (batch, n)):
         t = value.to(torch.float64).expand(batch, n)
-    elif isinstance(value, torch.Tensor) and value.shape == (batch,):
-        t = value.to(torch.float64)[:, None].expand(batch, n)
     else:
         shape = tuple(value.shape) if isinstance(value, torch.Tensor) else value
         raise ValueError(
-            f"{name} must be a number, {n} numbers, or a tensor of shape ({batch},), ({batch}, 1) or ({batch}, {n}); "
-            f"got {shape!r}"
+            f"{name} must be a number, {n} numbers (one per joint), or a tensor of shape ({batch}, 1) (one per arm) "
+            f"or ({batch}, {n}); got {shape!r}"
         )
     bad = ~(torch.isfinite(t) & (t >= 0) & (t <= MAX_GAIN))
     if bad.any():
@@ -232,8 +231,8 @@ class BatchedPDController:
     own gains and its own previous measurement (for :class:`felnn.BatchedPlant`).
 
     Args:
-        kp: Proportional gain (V/rad): a number, one per joint, or a tensor of shape
-            (B,) or (B, 1) (one per arm) or (B, n).
+        kp: Proportional gain (V/rad): a number, one per joint ((n,)), or a tensor of
+            shape (B, 1) (one per arm) or (B, n).
         kd: Derivative gain (V s/rad), the same forms.
         dt: Control period (s), for the backward difference.
         n_joints: Number of joints n.

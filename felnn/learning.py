@@ -72,7 +72,9 @@ class History:
     def __post_init__(self) -> None:
         if isinstance(self.n_joints, bool) or not (isinstance(self.n_joints, int) and self.n_joints > 0):
             raise ValueError(f"n_joints must be a positive integer, got {self.n_joints!r}")
-        if self.batch is not None and (isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1):
+        if self.batch is not None and (
+            isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1
+        ):
             raise ValueError(f"batch must be a positive integer or None, got {self.batch!r}")
         row = (self.n_joints,) if self.batch is None else (self.batch, self.n_joints)
         for name in _SERIES:
@@ -424,58 +426,87 @@ class _BatchedNoFeedforward:
 
 
 class _BatchedFastBasis:
-    """B basis models: the subsystem outputs along the (shared) trajectory computed
-    once, V_i = W_j f_jk per joint for all learners, and the rule's batched kernel."""
+    """B basis models: the subsystem outputs along each distinct trajectory computed
+    once, V_i = W_j f_jk per joint for all learners, and the rule's batched kernel.
 
-    def __init__(self, model: BasisInverseDynamics, inputs, optimizer, device) -> None:
+    ``inputs`` are (N, U, n) for U distinct trajectories and ``index`` (B,) maps each
+    arm to its own (None: one trajectory for all)."""
+
+    def __init__(self, model: BasisInverseDynamics, inputs, index, optimizer, device) -> None:
         with torch.no_grad():
-            feats = model.features(*inputs)
-        self.rows = [tuple(f[k].to(device) for f in feats) for k in range(inputs[0].shape[0])]
+            feats = [f.to(device) for f in model.features(*inputs)]  # (N, U, m) per joint
+        self.feats, self.index = feats, None if index is None else index.to(device)
         self.weights = [w.detach() for w in model.weights]  # views: they see every update
         self.update = optimizer.batch_updater(list(model.weights)) if optimizer is not None else None
 
     def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
-        fk = self.rows[k]
-        v_ff = torch.stack([torch.mv(w, f) for f, w in zip(fk, self.weights, strict=True)], -1).to(torch.float64)
+        if self.index is None:
+            fk = [f[k, 0] for f in self.feats]
+        else:
+            fk = [f[k].index_select(0, self.index) for f in self.feats]
+        # An elementwise product and a row sum, not a matrix-vector product: each
+        # learner's sum is then the same whatever the batch (BLAS blocks by size).
+        v_ff = torch.stack([(w * f).sum(-1) for f, w in zip(fk, self.weights, strict=True)], -1).to(torch.float64)
         if self.update is not None:
             self.update(fk, v_fb.to(self.weights[0].dtype))
         return v_ff
 
 
 class _BatchedFixed:
-    def __init__(self, model, inputs, device) -> None:
+    def __init__(self, model, inputs, index, device) -> None:
+        pick = torch.zeros(model.batch, dtype=torch.long) if index is None else index
         with torch.no_grad():
-            self.v_ff = model(*inputs).to(device=device, dtype=torch.float64)  # (N, B, n)
+            # Each arm's own trajectory's subsystems times its weights, as in _BatchedFastBasis.
+            v = [(f.index_select(1, pick) * w).sum(-1) for f, w in zip(model.features(*inputs), model.weights,
+                                                                         strict=True)]  # fmt: skip
+        self.v_ff = torch.stack(v, -1).to(device=device, dtype=torch.float64)  # (N, B, n)
 
     def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
         return self.v_ff[k]
 
 
-def _batched_feedforward(model, optimizer, trajectory: Trajectory, batch: int, n: int, device):
+def _distinct(trajectories: list[Trajectory]):
+    """(q, qd, qdd) of the distinct trajectories, each (N, U, n), and the arm -> index
+    map (None when all arms share one)."""
+    unique, index = {}, []
+    for t in trajectories:
+        index.append(unique.setdefault(id(t), len(unique)))
+    ordered = list({id(t): t for t in trajectories}.values())
+    inputs = [torch.stack([getattr(t, a) for t in ordered], 1) for a in ("q", "qd", "qdd")]
+    return inputs, (None if len(ordered) == 1 else torch.tensor(index))
+
+
+def _batched_feedforward(model, optimizer, trajectories: list[Trajectory], batch: int, n: int, device):
     if model is None:
         return _BatchedNoFeedforward(batch, n, device)
     if not isinstance(model, BasisInverseDynamics) or model.batch != batch:
         raise ValueError(
             f"a batched plant of {batch} arms needs BasisInverseDynamics(batch={batch}) (or None), got "
-            f"{type(model).__name__}" + (f" with batch={model.batch}" if isinstance(model, BasisInverseDynamics) else "")
+            f"{type(model).__name__}"
+            + (f" with batch={model.batch}" if isinstance(model, BasisInverseDynamics) else "")
         )
     if optimizer is not None and not isinstance(optimizer, FeedbackErrorRule):
         raise ValueError(f"a batched run learns with a rule of the FEL family, got {type(optimizer).__name__}")
     dtype = model.weights[0].dtype
-    inputs = [x.to(dtype) for x in (trajectory.q, trajectory.qd, trajectory.qdd)]
+    inputs, index = _distinct(trajectories)
+    inputs = [x.to(dtype) for x in inputs]
     if optimizer is None:
-        return _BatchedFixed(model, inputs, device)
-    return _BatchedFastBasis(model, inputs, optimizer, device)
+        return _BatchedFixed(model, inputs, index, device)
+    return _BatchedFastBasis(model, inputs, index, optimizer, device)
 
 
 class _BatchedLoop:
     """One repetition of B arms in lockstep; an arm that diverges stops alone (it is held
     at rest with V = 0 from then on and its rows are NaN), the others go on."""
 
-    def __init__(self, plant, ctrl: FELController, source, trajectory: Trajectory) -> None:
+    def __init__(self, plant, ctrl: FELController, source, trajectories: list[Trajectory]) -> None:
         self.plant, self.ctrl, self.source = plant, ctrl, source
         dev = getattr(plant, "device", torch.device("cpu"))
-        self.q_des, self.qd_des = trajectory.q.to(dev), trajectory.qd.to(dev)
+        if len({id(t) for t in trajectories}) == 1:
+            self.q_des, self.qd_des = trajectories[0].q.to(dev), trajectories[0].qd.to(dev)  # (N, n)
+        else:  # each arm its own: (N, B, n)
+            self.q_des = torch.stack([t.q for t in trajectories], 1).to(dev)
+            self.qd_des = torch.stack([t.qd for t in trajectories], 1).to(dev)
         self.measure_velocity = plant.measure_velocity if ctrl.needs_velocity else None
         self.alive = torch.ones(plant.batch, dtype=torch.bool, device=dev)
         self.delay = [torch.zeros(plant.batch, plant.dof, dtype=torch.float64, device=dev)
@@ -490,7 +521,7 @@ class _BatchedLoop:
         self.plant.reset_arms(mask, self.q_des[k_next], None)
 
     def repetition(self, rep: int, q: torch.Tensor, qd_m, tracing: bool, stopped: dict):
-        ctrl, source, plant, pd = self.ctrl, self.source, self.plant, self.ctrl.feedback
+        source, plant, pd = self.source, self.plant, self.ctrl.feedback
         q_des, qd_des, n_samples = self.q_des, self.qd_des, self.q_des.shape[0]
         zero = torch.zeros_like(q)
         se, sff, sfb, stot = (torch.zeros_like(q) for _ in range(4))
@@ -533,13 +564,14 @@ class _BatchedLoop:
         return (se, sff, sfb, stot), trace, q, qd_m
 
 
-def _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, keep, snapshot_every, start_repetition,
-                 reset, history) -> History:  # fmt: skip
+def _run_batched(plant, model, optimizer, trajectories, repetitions, ctrl, hooks, keep, snapshot_every,
+                 start_repetition, reset, history) -> History:  # fmt: skip
     batch, n = plant.batch, plant.dof
     if getattr(ctrl.feedback, "batch", batch) != batch:
         raise ValueError(f"the feedback controller has batch={ctrl.feedback.batch}, the plant {batch}")
-    source = _batched_feedforward(model, optimizer, trajectory, batch, n, getattr(plant, "device", None))
-    loop = _BatchedLoop(plant, ctrl, source, trajectory)
+    trajectory = trajectories[0]
+    source = _batched_feedforward(model, optimizer, trajectories, batch, n, getattr(plant, "device", None))
+    loop = _BatchedLoop(plant, ctrl, source, trajectories)
     params = list(model.parameters()) if model is not None else []
     hist = history if history is not None else History(n, batch=batch)
     if hist.batch != batch:
@@ -547,7 +579,7 @@ def _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, 
     for b in hist.stopped_arms:
         loop.alive[b] = False
     if reset:
-        q = plant.reset(trajectory.q[0], trajectory.qd[0])
+        q = plant.reset(torch.stack([t.q[0] for t in trajectories]), torch.stack([t.qd[0] for t in trajectories]))
         ctrl.feedback.reset(q)
     else:
         q = plant.measure()
@@ -572,7 +604,7 @@ def _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, 
         if params and ((r + 1) % snapshot_every == 0 or r == repetitions - 1 or r == 0):
             hist.weights[rep] = [p.detach().cpu().clone() for p in params]
         if trace is not None:
-            hist.traces[rep] = {"t": trajectory.t.clone(), "q_desired": trajectory.q.clone(),
+            hist.traces[rep] = {"t": trajectory.t.clone(), "q_desired": loop.q_des.cpu().clone(),
                                 **{key: torch.stack(val) for key, val in trace.items()}}  # fmt: skip
         for hook in hooks:
             hook.on_repetition_end(rep, hist)
@@ -580,6 +612,29 @@ def _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, 
             hist.stopped = f"every arm stopped by repetition {rep}"
             break
     return hist
+
+
+def _per_arm_trajectories(trajectory, batch: int) -> list[Trajectory]:
+    """A batched run's trajectory: one for every arm, or a sequence of ``batch`` (each
+    arm its own; the same object may repeat), all of one length, period and size."""
+    if isinstance(trajectory, Trajectory):
+        return [trajectory] * batch
+    if not isinstance(trajectory, (list, tuple)) or len(trajectory) != batch:
+        raise ValueError(
+            f"trajectory must be a felnn.Trajectory or a sequence of {batch} (one per arm), got "
+            f"{type(trajectory).__name__}" + (f" of length {len(trajectory)}" if isinstance(trajectory, (list, tuple))
+                                              else "")
+        )  # fmt: skip
+    first = trajectory[0]
+    for b, t in enumerate(trajectory):
+        if not isinstance(t, Trajectory):
+            raise TypeError(f"trajectory[{b}] must be a felnn.Trajectory, got {type(t).__name__}")
+        if t.q.shape != first.q.shape or abs(t.dt - first.dt) > 1e-12:
+            raise ValueError(
+                f"trajectory[{b}] has {len(t)} samples of {t.n_joints} joints at dt={t.dt}; trajectory[0] "
+                f"{len(first)} of {first.n_joints} at dt={first.dt}: a batch's trajectories must match"
+            )
+    return list(trajectory)
 
 
 def run(
@@ -609,7 +664,8 @@ def run(
         model: Inverse-dynamics model evaluated on the desired trajectory, or None.
         feedback: Feedback controller giving V_f (V)
             (:class:`felnn.interfaces.FeedbackController`).
-        trajectory: The desired movement, sampled at ``plant.control_dt``.
+        trajectory: The desired movement, sampled at ``plant.control_dt``; for a
+            batched plant, also a sequence of B of them (one per arm).
         repetitions: How many times to repeat it (> 0).
         optimizer: Learning rule fed with V_f as the output error; None: no learning
             (evaluation).
@@ -647,6 +703,10 @@ def run(
         (``History.stopped_arms``); its per-joint tensors are (R, B, n).
     """
     batched = getattr(plant, "batch", None) is not None
+    trajectories = None
+    if batched:
+        trajectories = _per_arm_trajectories(trajectory, plant.batch)
+        trajectory = trajectories[0]
     if keep_traces is None:
         keep_traces = () if batched else (0, -1)
     if snapshot_every is None:
@@ -663,7 +723,7 @@ def run(
              *([_Progress(progress)] if progress is not None else []), *callbacks]  # fmt: skip
     keep = {(r if r >= 0 else repetitions + r) for r in keep_traces}
     if batched:
-        return _run_batched(plant, model, optimizer, trajectory, repetitions, ctrl, hooks, keep, snapshot_every,
+        return _run_batched(plant, model, optimizer, trajectories, repetitions, ctrl, hooks, keep, snapshot_every,
                             start_repetition, reset, history)  # fmt: skip
     loop = _Loop(plant, ctrl, _feedforward(model, optimizer, trajectory, n, fast), trajectory, n)
     params = list(model.parameters()) if model is not None else []

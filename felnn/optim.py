@@ -193,6 +193,8 @@ def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, 
     else:
         s = scale_sq.sqrt()
         z, g = feature / s, grad / s
+    if _native_rls(param, grad, z, information, forgetting, delta, regularized, None if scale_sq is None else s):
+        return
     z = z.expand_as(param)
     lam = forgetting if isinstance(forgetting, float) else forgetting[:, :, None]
     information.mul_(lam).add_(z[:, :, None] * z[:, None, :])
@@ -207,6 +209,45 @@ def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, 
     if scale_sq is not None:
         du = du.div_(s)
     param.sub_(du)
+
+
+def rls_information(batch: int, m: int, delta, dtype=torch.float64, device=None) -> torch.Tensor:
+    """The initial information matrices I / delta of B learners, (B, m, m), laid out
+    learners innermost (the native kernel's layout; any torch op reads it as usual)."""
+    eye = torch.eye(m, dtype=dtype, device=device)
+    delta = delta[:, :, None] if isinstance(delta, torch.Tensor) else delta
+    out = torch.empty(m, m, batch, dtype=dtype, device=device).permute(2, 0, 1)
+    out.copy_(eye.expand(batch, m, m) / delta)
+    return out
+
+
+def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) -> bool:
+    """:func:`rls_batched` by the C kernel (:mod:`felnn.native`) where it applies: CPU,
+    float64, one regressor for the batch or one per learner, scales shared by the batch,
+    the information matrices in the kernel's layout. Returns whether it ran."""
+    b, m = param.shape
+    if not (param.device.type == "cpu" and param.dtype == torch.float64 and z.shape in ((m,), (b, m))
+            and (s is None or s.shape == (m,)) and information.stride() == (1, m * b, b)
+            and param.is_contiguous()):  # fmt: skip
+        return False
+    from felnn import native
+
+    kernel = native.function("rls_step", "felnn_rls_step", "iiipppipppp")
+    if kernel is None:
+        return False
+    lam = torch.as_tensor(forgetting, dtype=torch.float64).expand(b, 1).reshape(b).contiguous()
+    if regularized:
+        ridge = ((1.0 - lam) / torch.as_tensor(delta, dtype=torch.float64).expand(b, 1).reshape(b)).contiguous()
+    else:
+        ridge = torch.zeros(b, dtype=torch.float64)
+    g, zc = grad.contiguous(), z.contiguous()
+    sc = None if s is None else s.contiguous()
+    status = kernel(b, m, 64, information.data_ptr(), param.data_ptr(), zc.data_ptr(), 0 if zc.ndim == 1 else m,
+                                None if sc is None else sc.data_ptr(), g.data_ptr(), lam.data_ptr(),
+                                ridge.data_ptr())  # fmt: skip
+    if status:
+        raise FloatingPointError(f"learner {status - 1}: the RLS information matrix is not positive definite")
+    return True
 
 
 def _per_learner(name: str, value, params: Sequence[torch.Tensor], check: Callable[[float], bool], rule: str):
@@ -295,11 +336,15 @@ class FeedbackErrorRule(Optimizer):
 
     def _per_param(self, key: str, p: torch.Tensor, values, transform=None) -> torch.Tensor:
         """``state[p][key]``: one of a group's per-parameter values, as a tensor shaped
-        like ``p`` (optionally transformed), made once per dtype."""
+        like ``p`` (for a batch of learners, broadcastable to it), optionally
+        transformed, made once per dtype."""
         state = self.state[p]
         t = state.get(key)
         if t is None or t.dtype != p.dtype:
-            t = torch.as_tensor(values, dtype=p.dtype, device=p.device).expand_as(p).clone()
+            t = torch.as_tensor(values, dtype=p.dtype, device=p.device)
+            # A batch of learners (p: (B, m)) keeps a value shared by all as it is,
+            # (m,) or (B, 1): broadcast, not copied B times.
+            t = (t.expand_as(p) if p.ndim == 1 or t.numel() == 1 else t).clone()
             state[key] = t = transform(t) if transform is not None else t
         return t
 
@@ -344,9 +389,7 @@ class FeedbackErrorRule(Optimizer):
 
         return update
 
-    def batch_updater(
-        self, weights: Sequence[torch.Tensor]
-    ) -> Callable[[Sequence[torch.Tensor], torch.Tensor], None]:
+    def batch_updater(self, weights: Sequence[torch.Tensor]) -> Callable[[Sequence[torch.Tensor], torch.Tensor], None]:
         """The fast path for B learners at once (a batched basis model).
 
         Returns ``update(features, v_fb)``: for each joint j, learner b's weights
@@ -542,12 +585,22 @@ class RLSOptimizer(FeedbackErrorRule):
             m = p.shape[-1]
             eye = torch.eye(m, dtype=p.dtype, device=p.device)
             if p.ndim == 2:  # one information matrix per learner: (B, m, m)
-                delta = _column(group["delta"], p)
-                delta = delta[:, :, None] if isinstance(delta, torch.Tensor) else delta
-                state["R"] = eye.expand(p.shape[0], m, m) / delta
+                state["R"] = rls_information(p.shape[0], m, _column(group["delta"], p), p.dtype, p.device)
             else:
                 state["R"] = eye / group["delta"]
         return state["R"]
+
+    def _learner_columns(self, p, group) -> tuple[torch.Tensor, torch.Tensor]:
+        """The group's forgetting and delta as (B, 1) float64 columns, made again only
+        when the group's values change."""
+        state = self.state[p]
+        given = (group["forgetting"], group["delta"])
+        cached = state.get("_columns")
+        if cached is None or cached[0][0] is not given[0] or cached[0][1] is not given[1]:
+            cols = tuple(torch.as_tensor(v, dtype=torch.float64, device=p.device).expand(p.shape[0]).reshape(-1, 1)
+                         .contiguous() for v in given)  # fmt: skip
+            cached = state["_columns"] = (given, cols)
+        return cached[1]
 
     def covariance(self, p: torch.Tensor) -> torch.Tensor:
         """P = R^-1 of a parameter, shape (m, m)."""
@@ -556,9 +609,9 @@ class RLSOptimizer(FeedbackErrorRule):
 
     def _kernel(self, p, grad, f, group, i) -> None:
         if p.ndim == 2:  # a batch of learners, one per row
-            rls_batched(p, grad, f, self._information(p, group), forgetting=_column(group["forgetting"], p),
-                        delta=_column(group["delta"], p), regularized=group["regularized"],
-                        scale_sq=self._scale_sq(p, group, i))  # fmt: skip
+            lam, delta = self._learner_columns(p, group)
+            rls_batched(p, grad, f, self._information(p, group), forgetting=lam, delta=delta,
+                        regularized=group["regularized"], scale_sq=self._scale_sq(p, group, i))  # fmt: skip
             return
         if p.ndim != 1:
             raise ValueError(

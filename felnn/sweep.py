@@ -29,8 +29,8 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from felnn.config import PRESETS, RULE_OPTIONS, ExperimentConfig, InvalidConfigError
+from felnn.learning import RunCallback
 from felnn.storage import RunLock, atomic_write_json, read_sealed_json, write_sealed_json
 
 __all__ = ["BATCHABLE", "SWEEP_SCHEMA", "SweepConfig", "parse_grid", "run_batch", "run_sweep"]
@@ -178,17 +179,17 @@ class SweepConfig:
                           sort_keys=True, default=str)  # fmt: skip
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
-    def batches(self, points: list[dict]) -> list[list[dict]]:
+    def batches(self, points: list[dict], parts: int = 1) -> list[list[dict]]:
         """Points grouped so that a batch's arms differ only in :data:`BATCHABLE` fields
-        (and, with a perturbation, share their seed), at most ``batch_size`` each."""
+        and their seed, at most ``batch_size`` each, and each group cut into at least
+        ``parts`` batches (one per worker) where it has the points."""
         groups: dict[str, list[dict]] = {}
         for point in points:
             cfg = self.config(point)
             fixed = _flat(cfg.identity())
             for name in BATCHABLE:
                 fixed.pop(name, None)
-            if not self.perturbation or cfg.model == "mlp":
-                fixed.pop("seed", None)
+            fixed.pop("seed", None)  # a batch's arms may follow their own seed's patterns
             if not _batchable(cfg):
                 fixed["_alone"] = json.dumps(point, sort_keys=True, default=str)  # runs one by one
             if not _batchable_tau(cfg):
@@ -196,7 +197,8 @@ class SweepConfig:
             groups.setdefault(json.dumps(fixed, sort_keys=True, default=str), []).append(point)
         out = []
         for members in groups.values():
-            out += [members[i : i + self.batch_size] for i in range(0, len(members), self.batch_size)]
+            size = max(1, min(self.batch_size, math.ceil(len(members) / parts)))
+            out += [members[i : i + size] for i in range(0, len(members), size)]
         return out
 
 
@@ -261,7 +263,7 @@ def _gains(configs, plant, name: str):
         auto = PDController.for_plant(plant, velocity=configs[0].velocity)
         return torch.tensor([getattr(auto, name) if getattr(c, name) == "auto" else [float(getattr(c, name))] *
                              plant.dof for c in configs], dtype=torch.float64)  # fmt: skip
-    return _per_arm(configs, lambda c: getattr(c, name))
+    return _per_arm(configs, lambda c: getattr(c, name))[:, None]  # (B, 1): one gain per arm
 
 
 def _summary(point: dict, key: str, mse: torch.Tensor, stopped: str | None, test_pd, test_mse, weight_error) -> dict:
@@ -277,10 +279,24 @@ def _summary(point: dict, key: str, mse: torch.Tensor, stopped: str | None, test
     }  # fmt: skip
 
 
-def run_batch(spec: dict) -> list[dict]:
+class _Report(RunCallback):
+    """Reports each repetition's share of the batch's points to ``report(points)``."""
+
+    def __init__(self, report: Callable[[float], object] | None, points: int, repetitions: int) -> None:
+        self.report, self.share = report, points / repetitions
+
+    def on_repetition_end(self, repetition: int, history) -> None:
+        if self.report is not None:
+            self.report(self.share)
+
+
+def run_batch(spec: dict, report: Callable[[float], object] | None = None) -> list[dict]:
     """Run one batch of points; a pure function of ``spec`` (plain data: the
     :class:`SweepConfig` fields and the batch's points and keys), so that a local
-    process and a Ray task give the same bits. Returns one result per point."""
+    process and a Ray task give the same bits. Returns one result per point.
+
+    ``report(points)``, if given, is called after every training repetition with the
+    share of the batch's points that repetition stands for (for a progress bar)."""
     torch.set_num_threads(1)
     sweep = SweepConfig(**spec["sweep"])
     points, keys = spec["points"], spec["keys"]
@@ -288,9 +304,10 @@ def run_batch(spec: dict) -> list[dict]:
     c0 = configs[0]
     t0 = time.perf_counter()
     if not _batchable(c0):
-        results = [_run_alone(sweep, p, k, c) for p, k, c in zip(points, keys, configs, strict=True)]
+        results = [_run_alone(sweep, p, k, c, _Report(report, 1, c.repetitions))
+                   for p, k, c in zip(points, keys, configs, strict=True)]  # fmt: skip
     else:
-        results = _run_batched(sweep, points, keys, configs)
+        results = _run_batched(sweep, points, keys, configs, _Report(report, len(points), c0.repetitions))
     wall = time.perf_counter() - t0
     for r in results:
         r["batch_size"], r["batch_wall_s"] = len(points), wall
@@ -301,7 +318,7 @@ def _batchable(cfg: ExperimentConfig) -> bool:
     return cfg.model == "basis" and cfg.rule != "adam"
 
 
-def _run_batched(sweep: SweepConfig, points, keys, configs) -> list[dict]:
+def _run_batched(sweep: SweepConfig, points, keys, configs, progress: RunCallback) -> list[dict]:
     from felnn.builders import make_model_for, make_plant
     from felnn.control import BatchedPDController, FELController
     from felnn.learning import run
@@ -310,9 +327,19 @@ def _run_batched(sweep: SweepConfig, points, keys, configs) -> list[dict]:
 
     c0, batch = configs[0], len(configs)
     plant = make_plant(c0)
-    train, test = _patterns(c0, plant, sweep.perturbation, points[0]["seed"] if sweep.perturbation else 0)
+    # Each arm follows its own seed's patterns (one pair per distinct seed).
+    patterns = {}
+    for p in points:
+        seed = p["seed"] if sweep.perturbation else 0
+        if seed not in patterns:
+            patterns[seed] = _patterns(c0, plant, sweep.perturbation, seed)
+    seeds = [p["seed"] if sweep.perturbation else 0 for p in points]
+    train = [patterns[s][0] for s in seeds]
+    test = [patterns[s][1] for s in seeds] if c0.test is not None else None
     model = BasisInverseDynamics(make_model_for(c0, plant).basis, batch=batch)
-    rule = _batched_rule(configs, model, train)
+    # The normalizing scales come from the preset's own training pattern, the same for
+    # every arm (a seed's offset must not change its learner's step sizes).
+    rule = _batched_rule(configs, model, _patterns(c0, plant, 0.0, 0)[0])
     kp, kd = _gains(configs, plant, "kp"), _gains(configs, plant, "kd")
 
     def feedback():
@@ -325,7 +352,7 @@ def _run_batched(sweep: SweepConfig, points, keys, configs) -> list[dict]:
         events[c0.payload_at] = lambda p: p.attach_payload(masses)
     pd = feedback()
     history = run(arms, model, pd, train, c0.repetitions, rule, controller=FELController(model, pd, c0.feedback_delay),
-                  events=events)  # fmt: skip
+                  events=events, callbacks=[progress])  # fmt: skip
     test_pd = test_mse = None
     if test is not None:
         test_pd = _evaluate(arms, None, feedback(), test, c0)
@@ -360,7 +387,7 @@ def _evaluate(arms, model, pd, trajectory, cfg) -> list:
     return [None if b in hist.stopped_arms else hist.mse[0, b].tolist() for b in range(arms.batch)]
 
 
-def _run_alone(sweep: SweepConfig, point: dict, key: str, cfg: ExperimentConfig) -> dict:
+def _run_alone(sweep: SweepConfig, point: dict, key: str, cfg: ExperimentConfig, progress: RunCallback) -> dict:
     """A point with no batched form (MLP, Adam) on the PyBullet plant."""
     from felnn.builders import make_feedback, make_learning_rule, make_model_for, make_plant
     from felnn.control import FELController
@@ -375,7 +402,8 @@ def _run_alone(sweep: SweepConfig, point: dict, key: str, cfg: ExperimentConfig)
     pd = make_feedback(cfg, plant)
     events = {cfg.payload_at: (lambda p: p.attach_payload(cfg.payload_mass))} if cfg.payload_at is not None else {}
     history = run(plant, model, pd, train, cfg.repetitions, rule, controller=FELController(model, pd,
-                  cfg.feedback_delay), keep_traces=(), snapshot_every=10**9, events=events)  # fmt: skip
+                  cfg.feedback_delay), keep_traces=(), snapshot_every=10**9, events=events,
+                  callbacks=[progress])  # fmt: skip
     test_pd = test_mse = None
     if test is not None and history.stopped is None:
         test_pd = evaluate(None, test, cfg).mse[0].tolist()
@@ -385,14 +413,23 @@ def _run_alone(sweep: SweepConfig, point: dict, key: str, cfg: ExperimentConfig)
 
 
 # ------------------------------------------------------------------ the sweep
-def _local_map(specs: list[dict], workers: int) -> Iterable[list[dict]]:
+def _local_map(specs: list[dict], workers: int, report) -> Iterable[list[dict]]:
+    """Each batch in this process (one worker) or in a pool of processes, whose
+    repetition reports come back through a queue."""
     if workers == 1 or len(specs) == 1:
         for spec in specs:
-            yield run_batch(spec)
+            yield run_batch(spec, report)
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        for fut in as_completed([pool.submit(run_batch, s) for s in specs]):
-            yield fut.result()
+    ctx = get_context("spawn")
+    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        queue = manager.Queue() if report is not None else None
+        pending = {pool.submit(run_batch, s, None if queue is None else queue.put) for s in specs}
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            while queue is not None and not queue.empty():
+                report(queue.get())
+            for fut in done:
+                yield fut.result()
 
 
 def run_sweep(
@@ -432,6 +469,17 @@ def run_sweep(
         return _run_sweep(sweep, backend, workers, address, use_cache, progress, retries)
 
 
+def _ray_cpus(address) -> int:
+    """CPUs of the Ray cluster the sweep will use (this machine's without one)."""
+    try:
+        import ray
+    except ImportError:
+        return os.cpu_count() or 1
+    if ray.is_initialized():
+        return int(ray.cluster_resources().get("CPU", 1))
+    return os.cpu_count() or 1 if address is None else 1
+
+
 def _point_path(out: Path, key: str) -> Path:
     return out / "points" / f"{key}.json"
 
@@ -453,13 +501,21 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
     reused = len(results)
     key_of = {json.dumps(p, sort_keys=True, default=str): k for p, k in zip(points, keys, strict=True)}
     fields = dataclasses.asdict(sweep)
+    parts = _ray_cpus(address) if backend == "ray" else (workers or os.cpu_count() or 1)
     specs = [{"sweep": fields, "points": b, "keys": [key_of[json.dumps(p, sort_keys=True, default=str)] for p in b]}
-             for b in sweep.batches(todo)]  # fmt: skip
+             for b in sweep.batches(todo, parts)]  # fmt: skip
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(points), initial=reused, unit="point", desc="sweep", dynamic_ncols=True)
+        # Over all points, the cached ones counted as done; running batches report each
+        # repetition as its share of their points, so the ETA moves from the start.
+        bar = tqdm(total=len(points), initial=reused, unit="point", desc="sweep", dynamic_ncols=True,
+                   bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")  # fmt: skip
+
+    def report(share: float) -> None:
+        bar.update(share)
+
     t0 = time.perf_counter()
     try:
         if backend == "ray":
@@ -467,13 +523,17 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
 
             batches = ray_map(run_batch, specs, address=address, retries=retries)
         else:
-            batches = _local_map(specs, min(workers or os.cpu_count() or 1, max(len(specs), 1)))
+            batches = _local_map(specs, min(workers or os.cpu_count() or 1, max(len(specs), 1)),
+                                 report if bar is not None else None)  # fmt: skip
+        done = reused
         for batch_results in batches:
             for r in batch_results:
                 write_sealed_json(_point_path(out, r["key"]), r)
                 results[r["key"]] = r
+            done += len(batch_results)
             if bar is not None:
-                bar.update(len(batch_results))
+                # A finished batch's points count in full (its evaluation, too).
+                bar.update(max(0.0, done - bar.n))
     finally:
         if bar is not None:
             bar.close()
@@ -482,4 +542,3 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
                    backend=backend)  # fmt: skip
     atomic_write_json(out / "results.json", summary)
     return summary
-

@@ -161,7 +161,7 @@ def test_model_table():
 #: of felnn, present or future, is on the learner side and is checked.
 HARNESS = {"felnn", "felnn.__main__", "felnn.cli", "felnn.config", "felnn.builders", "felnn.experiments",
            "felnn.checkpointing", "felnn.reports", "felnn.ablation", "felnn.ablation_report", "felnn.baselines",
-           "felnn.figures"}  # fmt: skip
+           "felnn.figures", "felnn.sweep", "felnn.sweep_report", "felnn.sweep_ray"}  # fmt: skip
 FORBIDDEN = ("felnn.plant", "pybullet", "pybullet_data", "pybullet_utils", "pinocchio", "yourdfpy")
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from felnn import storage
 
-__all__ = ["NATIVE_ENV", "as_pointer", "available", "load"]
+__all__ = ["NATIVE_ENV", "as_pointer", "available", "function", "load"]
 
 #: Set to ``0`` to never compile or load a kernel (the torch paths are then used).
 NATIVE_ENV = "FELNN_NATIVE"
@@ -38,7 +38,9 @@ _HERE = Path(__file__).parent
 # -march=native: the library is keyed by the CPU it was built on (below), so a cache
 # shared between machines never serves one CPU's code to another. libmvec gives the
 # arm loops vectorized sin, cos and tanh without -ffast-math (which would drop NaN).
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-fPIC", "-shared"]
+# -ffp-contract=off: no fused multiply-add, so that a loop's vector body and its
+# scalar remainder give the same bits (an arm's result never depends on its lane).
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp-simd", "-fPIC", "-shared"]
 _LIBMVEC = ["-DFELNN_LIBMVEC", "-lmvec"]
 
 
@@ -94,6 +96,24 @@ def load(name: str) -> ctypes.CDLL | None:
     except OSError as e:
         warnings.warn(f"could not load {target}: {e}; using the torch path", stacklevel=2)
         return None
+
+
+#: Argument kinds of :func:`function`: ``"i"`` a C int, ``"d"`` a double, ``"p"`` a pointer.
+_KINDS = {"i": ctypes.c_int, "d": ctypes.c_double, "p": ctypes.c_void_p}
+
+
+@cache
+def function(name: str, symbol: str, signature: str):
+    """The typed C function ``symbol`` of kernel library ``name`` (int result), or None
+    when native kernels are unavailable; ``signature`` gives each argument's kind
+    (``"i"``, ``"d"``, ``"p"``), e.g. ``"iipd"``."""
+    lib = load(name)
+    if lib is None:
+        return None
+    fn = getattr(lib, symbol)
+    fn.restype = ctypes.c_int
+    fn.argtypes = [_KINDS[k] for k in signature]
+    return fn
 
 
 def as_pointer(array: np.ndarray, dtype=np.float64) -> int:

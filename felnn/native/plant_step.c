@@ -7,8 +7,11 @@
  * (sums of joint velocities), tanh atoms, and monomials built as a tree (monomial k =
  * monomial parent[k] * atom atom[k]). Torque-space bias terms (row, monomial) and mass
  * terms (row, column, monomial) carry one coefficient per arm. Arms are processed in
- * blocks with the arm index innermost, so every line below is a loop the compiler
- * vectorizes across arms; an arm's numbers never depend on the other arms'. */
+ * blocks of BLOCK lanes with the arm index innermost, so every line below is a loop the
+ * compiler vectorizes across arms. The trip count is the constant BLOCK and a short
+ * last block is padded with copies of its last arm, so every arm goes through the same
+ * vector code (vector and scalar sin/cos/tanh differ in the last bit): an arm's
+ * numbers never depend on the other arms' or on the batch size. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -25,7 +28,8 @@ double tanh(double);
 #endif
 
 /* The arm loops touch disjoint rows of the work buffers: ivdep lets them vectorize. */
-#define FOR_A _Pragma("GCC ivdep") for (int a = 0; a < nb; ++a)
+#define BLOCK 32
+#define FOR_A _Pragma("GCC ivdep") for (int a = 0; a < BLOCK; ++a)
 
 int felnn_plant_period(
     int B, int n, int nsub, double dt, double inv_width, int block,
@@ -38,10 +42,12 @@ int felnn_plant_period(
     const double *cv,     /* (B, n): gain * saturated voltage, N m */
     double *q, double *qd /* (B, n), in and out */)
 {
+    (void)block;
     /* Atom layout: 0 = one, 1..T cos, T+1..2T sin, rates, n qdd atoms (= 1: the mass
      * terms carry their column), n tanh atoms. */
     const int n_atoms = 1 + 2 * T + R + 2 * n;
-    const int nbmax = block;
+    const int nbmax = BLOCK;
+    const int NT = NB + NM;
     double *atoms = malloc(sizeof(double) * (size_t)n_atoms * nbmax);
     double *mono = malloc(sizeof(double) * (size_t)P * nbmax);
     double *x = malloc(sizeof(double) * (size_t)n * nbmax);
@@ -49,19 +55,28 @@ int felnn_plant_period(
     double *u = malloc(sizeof(double) * (size_t)n * nbmax);
     double *r = malloc(sizeof(double) * (size_t)n * nbmax);
     double *m = malloc(sizeof(double) * (size_t)n * n * nbmax);
+    double *cb = malloc(sizeof(double) * (size_t)(NT > 0 ? NT : 1) * nbmax);
     int status = 0;
-    if (!atoms || !mono || !x || !v || !u || !r || !m) { status = -1; goto done; }
+    if (!atoms || !mono || !x || !v || !u || !r || !m || !cb) { status = -1; goto done; }
     for (int a = 0; a < nbmax; ++a) atoms[a] = 1.0;
     for (int k = 0; k < n; ++k)
         for (int a = 0; a < nbmax; ++a) atoms[(size_t)(1 + 2 * T + R + k) * nbmax + a] = 1.0;
     for (int a = 0; a < nbmax; ++a) mono[a] = 1.0;
 
     for (int a0 = 0; a0 < B; a0 += nbmax) {
-        const int nb = (B - a0 < nbmax) ? B - a0 : nbmax;
+        const int nb = (B - a0 < BLOCK) ? B - a0 : BLOCK;
+        /* Lanes past the batch's end repeat its last arm: valid numbers, results dropped. */
         for (int j = 0; j < n; ++j) {
             double *xj = x + (size_t)j * nbmax, *vj = v + (size_t)j * nbmax, *uj = u + (size_t)j * nbmax;
-            FOR_A { xj[a] = q[(size_t)(a0 + a) * n + j]; vj[a] = qd[(size_t)(a0 + a) * n + j];
-                    uj[a] = cv[(size_t)(a0 + a) * n + j]; }
+            for (int a = 0; a < BLOCK; ++a) {
+                const size_t src = (size_t)(a0 + (a < nb ? a : nb - 1)) * n + j;
+                xj[a] = q[src]; vj[a] = qd[src]; uj[a] = cv[src];
+            }
+        }
+        for (int t = 0; t < NT; ++t) {
+            double *ct = cb + (size_t)t * nbmax;
+            const double *src = coef + (size_t)t * B + a0;
+            for (int a = 0; a < BLOCK; ++a) ct[a] = src[a < nb ? a : nb - 1];
         }
         for (int s = 0; s < nsub; ++s) {
             for (int i = 0; i < T; ++i) {
@@ -100,12 +115,12 @@ int felnn_plant_period(
             memset(m, 0, sizeof(double) * (size_t)n * n * nbmax);
             for (int t = 0; t < NB; ++t) {
                 double *rj = r + (size_t)bias_row[t] * nbmax;
-                const double *mk = mono + (size_t)bias_mono[t] * nbmax, *ct = coef + (size_t)t * B + a0;
+                const double *mk = mono + (size_t)bias_mono[t] * nbmax, *ct = cb + (size_t)t * nbmax;
                 FOR_A rj[a] -= ct[a] * mk[a];
             }
             for (int t = 0; t < NM; ++t) {
                 double *mjk = m + ((size_t)mass_row[t] * n + mass_col[t]) * nbmax;
-                const double *mk = mono + (size_t)mass_mono[t] * nbmax, *ct = coef + (size_t)(NB + t) * B + a0;
+                const double *mk = mono + (size_t)mass_mono[t] * nbmax, *ct = cb + (size_t)(NB + t) * nbmax;
                 FOR_A mjk[a] += ct[a] * mk[a];
             }
             /* Cholesky of the lower triangle, in place, then the two triangular solves. */
@@ -115,7 +130,8 @@ int felnn_plant_period(
                     const double *ljk = m + ((size_t)j * n + k) * nbmax;
                     FOR_A mjj[a] -= ljk[a] * ljk[a];
                 }
-                FOR_A { if (!(mjj[a] > 0.0)) status = a0 + a + 1; mjj[a] = sqrt(mjj[a]); }
+                for (int a = 0; a < nb; ++a) if (!(mjj[a] > 0.0)) status = a0 + a + 1;
+                FOR_A mjj[a] = sqrt(mjj[a]);
                 for (int i = j + 1; i < n; ++i) {
                     double *mij = m + ((size_t)i * n + j) * nbmax;
                     for (int k = 0; k < j; ++k) {
@@ -152,10 +168,10 @@ int felnn_plant_period(
         }
         for (int j = 0; j < n; ++j) {
             const double *xj = x + (size_t)j * nbmax, *vj = v + (size_t)j * nbmax;
-            FOR_A { q[(size_t)(a0 + a) * n + j] = xj[a]; qd[(size_t)(a0 + a) * n + j] = vj[a]; }
+            for (int a = 0; a < nb; ++a) { q[(size_t)(a0 + a) * n + j] = xj[a]; qd[(size_t)(a0 + a) * n + j] = vj[a]; }
         }
     }
 done:
-    free(atoms); free(mono); free(x); free(v); free(u); free(r); free(m);
+    free(atoms); free(mono); free(x); free(v); free(u); free(r); free(m); free(cb);
     return status;
 }

@@ -25,7 +25,6 @@ rounding; an arm's numbers never depend on the other arms' in either.
 
 from __future__ import annotations
 
-import ctypes
 import math
 from collections.abc import Sequence
 
@@ -332,7 +331,9 @@ class BatchedPlant:
         if outside.any():
             b, j = (int(x) for x in outside.nonzero()[0])
             lo, hi = self.limits[j]
-            raise ValueError(f"q[{b}, {j}]={qv[b, j].item()!r} rad is outside joint {j + 1}'s limits [{lo:.4g}, {hi:.4g}]")
+            raise ValueError(
+                f"q[{b}, {j}]={qv[b, j].item()!r} rad is outside joint {j + 1}'s limits [{lo:.4g}, {hi:.4g}]"
+            )
         fast = qdv.abs() > MAX_JOINT_SPEED
         if fast.any():
             b, j = (int(x) for x in fast.nonzero()[0])
@@ -446,7 +447,7 @@ class BatchedPlant:
     def _native_period(self, cv: np.ndarray) -> None:
         t = self._tables
         ip, dp = _int_pointer, native.as_pointer
-        status = _kernel().felnn_plant_period(
+        status = _kernel()(
             self.batch, self.dof, self._n_sub, self.physics_dt, 1.0 / self.coulomb_width, self._block,
             len(t.angles), ip(self._ang_ptr), ip(self._ang_idx), len(t.rates), ip(self._rate_ptr), ip(self._rate_idx),
             len(t.parent), ip(self._parent), ip(self._atom),
@@ -509,16 +510,4 @@ def _int_pointer(array: np.ndarray) -> int:
 
 
 def _kernel():
-    lib = native.load("plant_step")
-    if lib is not None and not getattr(lib, "_felnn_typed", False):
-        fn = lib.felnn_plant_period
-        c = ctypes
-        fn.restype = c.c_int
-        ints = [c.c_int] * 3
-        fn.argtypes = [*ints, c.c_double, c.c_double, c.c_int,
-                       c.c_int, c.c_void_p, c.c_void_p, c.c_int, c.c_void_p, c.c_void_p,
-                       c.c_int, c.c_void_p, c.c_void_p, c.c_int, c.c_void_p, c.c_void_p,
-                       c.c_int, c.c_void_p, c.c_void_p, c.c_void_p,
-                       c.c_void_p, c.c_void_p, c.c_void_p, c.c_void_p]  # fmt: skip
-        lib._felnn_typed = True
-    return lib
+    return native.function("plant_step", "felnn_plant_period", "iiiddi" + "ipp" * 2 + "ipp" + "ipp" + "ippp" + "pppp")
