@@ -1,8 +1,9 @@
-"""Where each learning rule becomes unstable: a sweep of its step size.
+"""Where each learning rule becomes unstable: a sweep of its step size, batched.
 
 For every rule and setting, 10 repetitions of the training pattern under Exp II and
-Exp III gains. A run that diverges stops cleanly (``History.stopped``); the table says
-at which repetition, and the last joint-2 MSE relative to PD alone otherwise.
+Exp III gains, each rule's settings as one batch of arms (:func:`felnn.run_sweep`). A run
+that diverges stops cleanly (the point's ``stopped``); the table says at which
+repetition, and the last joint-2 MSE relative to PD alone otherwise.
 
     python experiments/stability.py [--out runs/stability] [--repetitions 10]
 """
@@ -37,20 +38,19 @@ train = felnn.training_pattern()
 rows = []
 for condition in ("exp2", "exp3"):
     base = ExperimentConfig.preset(condition)
-    pd = felnn.PDController(base.kp, base.kd)
     with felnn.PumaPlant() as plant:
-        pd_mse = felnn.run(plant, None, pd, train, 1).mse[0, 1].item()
-    for rule, key, values, fixed in SWEEPS.values():
-        for value in values:
-            config = ExperimentConfig.from_dict({**base.to_dict(), "rule": rule, **fixed, key: value})
-            model = felnn.BasisInverseDynamics()
-            opt = felnn.make_learning_rule(config, model, train)
-            with felnn.PumaPlant() as plant:
-                h = felnn.run(plant, model, pd, train, args.repetitions, opt, keep_traces=())
+        pd_mse = felnn.run(plant, None, felnn.PDController(base.kp, base.kd), train, 1).mse[0, 1].item()
+    for name, (rule, key, values, fixed) in SWEEPS.items():
+        sweep = felnn.SweepConfig(condition, grid={key: values}, out=str(out / f"{condition}-{name}"),
+                                  settings={"rule": rule, **fixed, "repetitions": args.repetitions, "test": None})  # fmt: skip
+        for point in felnn.run_sweep(sweep)["points"]:
+            value = point["point"][key]
             row = {
-                "condition": condition, "rule": rule, "setting": ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
-                "stable": h.stopped is None, "repetitions_done": len(h),
-                "last_mse_over_pd": h.mse[-1, 1].item() / pd_mse if len(h) else None, "stopped": h.stopped,
+                "condition": condition, "rule": rule,
+                "setting": ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
+                "stable": point["stopped"] is None, "repetitions_done": len(point["curve"]),
+                "last_mse_over_pd": point["curve"][-1][1] / pd_mse if point["stopped"] is None else None,
+                "stopped": point["stopped"],
             }  # fmt: skip
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -45,7 +45,16 @@ from felnn.reports import RECOVERY_FACTOR, first_at_or_below, relative_weight_er
 from felnn.storage import RunLock, atomic_write_json, finite_json
 from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
 
-__all__ = ["CONDITIONS", "LEARNERS", "AblationConfig", "run_ablation", "run_job", "summarize"]
+__all__ = [
+    "BATCHED_LEARNERS",
+    "CONDITIONS",
+    "LEARNERS",
+    "AblationConfig",
+    "run_ablation",
+    "run_job",
+    "run_jobs_batched",
+    "summarize",
+]
 
 #: Feedback gains of the paper's Exp II and Exp III (V/rad, V s/rad): their presets'.
 CONDITIONS = {name: (PRESETS[name]["kp"], PRESETS[name]["kd"]) for name in ("exp2", "exp3")}
@@ -270,6 +279,168 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
     return result
 
 
+#: Learners whose jobs run batched (:func:`run_jobs_batched`): every (condition, seed) of
+#: one learner as one :class:`felnn.BatchedPlant`. The MLP's jobs run one by one.
+BATCHED_LEARNERS = ("pd", "computed_torque", "direct_inverse", "basis", "basis_normalized", "basis_nlms",
+                    "basis_rls")  # fmt: skip
+
+
+def _batched_evaluation(model, trajectories: list[Trajectory], kp, kd, dt: float) -> torch.Tensor:
+    """:func:`felnn.experiments.evaluate` for B arms: one repetition of each arm's own
+    trajectory on fresh arms, no learning; the mean squares (B, n)."""
+    from felnn.control import BatchedPDController
+    from felnn.plant import BatchedPlant, PumaPlant
+
+    plant = PumaPlant()
+    arms = BatchedPlant(plant, batch=len(trajectories))
+    pd = BatchedPDController(kp, kd, dt, plant.dof, len(trajectories))
+    hist = run(arms, model, pd, trajectories, 1, None)
+    plant.close()
+    return hist.mse[0]
+
+
+def _batched_rule(exp: ExperimentConfig, model: BasisInverseDynamics, trains: list[Trajectory]):
+    """``make_learning_rule`` for a batched model whose arms train on their own
+    patterns: each learner's scales from its own pattern, as a job alone has them."""
+    from felnn.optim import make_optimizer
+
+    if exp.rule == "paper":
+        return make_optimizer("paper", model.parameters(), tau=exp.tau_for(model), dt=exp.control_dt)
+    single = BasisInverseDynamics(model.basis)
+    per_arm = [single.subsystem_scales(t.q, t.qd, t.qdd) for t in trains]
+    scales = [torch.stack([s[j] for s in per_arm]) for j in range(len(model.sizes))]  # (B, m) per joint
+    options = dict(getattr(exp, exp.rule))
+    if exp.rule == "normalized":
+        options["dt"] = exp.control_dt
+    return make_optimizer(exp.rule, model.parameters(), scales=scales, **options)
+
+
+def run_jobs_batched(config: AblationConfig, learner: str, jobs: list[tuple[str, int]], key: str | None = None) -> list:
+    """Every (condition, seed) of ``jobs`` for one learner of :data:`BATCHED_LEARNERS`,
+    as one batch of arms: the same steps and results as :func:`run_job` for each (each
+    arm with its own seed's patterns and its condition's gains; learner b sees only arm
+    b's signals), in one pass of the batched engine."""
+    from felnn.control import BatchedPDController
+    from felnn.plant import BatchedPlant, PumaPlant
+
+    if learner not in BATCHED_LEARNERS:
+        raise ValueError(f"learner {learner!r} has no batched form; batched learners are {BATCHED_LEARNERS}")
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    batch = len(jobs)
+    plant = PumaPlant()
+    limits = plant.params.joint_limits
+    base = ExperimentConfig.preset(jobs[0][0], figures=False, test=None)
+    overrides = LEARNERS[learner] or {}
+    exp = dataclasses.replace(base, **overrides) if overrides else base
+    kp = torch.tensor([[CONDITIONS[c][0]] for c, _ in jobs], dtype=torch.float64)
+    kd = torch.tensor([[CONDITIONS[c][1]] for c, _ in jobs], dtype=torch.float64)
+    dt = exp.control_dt
+    patterns = {}
+    for _, seed in jobs:
+        if seed not in patterns:
+            offset = _offset(seed, config.perturbation, plant.dof)
+            train, test = training_pattern().perturbed(offset), test_pattern().perturbed(offset)
+            train.check_limits(limits)
+            patterns[seed] = (train, test, _generalization_family(config, seed, _rms_speed(training_pattern()),
+                                                                    limits))  # fmt: skip
+    trains = [patterns[s][0] for _, s in jobs]
+    tests = [patterns[s][1] for _, s in jobs]
+    families = [patterns[s][2] for _, s in jobs]
+    cells = [(sp, i) for sp in config.speeds for i in range(config.generalization_trajectories)]
+
+    def evaluation(model, trajs):
+        return _batched_evaluation(model, trajs, kp, kd, dt)
+
+    pd_train, pd_test = evaluation(None, trains), evaluation(None, tests)
+    pd_family = {c: evaluation(None, [f[c[0]][c[1]] for f in families])[:, 1] for c in cells}
+
+    arms = BatchedPlant(plant, batch=batch)
+    pd = BatchedPDController(kp, kd, dt, plant.dof, batch)
+    model, opt, mode_switch = None, None, None
+    quiet = {"keep_traces": (), "snapshot_every": 10**9}
+    if learner == "pd":
+        history = run(arms, None, pd, trains, 1, **quiet)
+    elif learner == "computed_torque":
+        # The exact inverse model of the nominal arm: the basis with its true weights.
+        model = BasisInverseDynamics(batch=batch)
+        with torch.no_grad():
+            for w, t in zip(model.weights, plant.true_weights(), strict=True):
+                w.copy_(t.expand_as(w))
+        history = run(arms, model, pd, trains, 2, **quiet)
+    elif learner == "direct_inverse":
+        model = BasisInverseDynamics(batch=batch)
+        opt = _batched_rule(dataclasses.replace(exp, rule="normalized"), model, trains)
+        mode_switch = max(1, round(config.direct_inverse_learning_fraction * config.repetitions))
+        history = direct_inverse_learning(arms, model, pd, trains, mode_switch, opt)
+        history.extend(run(arms, model, pd, trains, config.repetitions - mode_switch, None, reset=False,
+                           start_repetition=mode_switch, **quiet))  # fmt: skip
+    else:
+        model = BasisInverseDynamics(batch=batch)
+        opt = _batched_rule(exp, model, trains)
+        history = run(arms, model, pd, trains, config.repetitions, opt, **quiet)
+
+    learns = learner not in ("pd", "computed_torque", "direct_inverse")
+    results = []
+    for b, (condition, seed) in enumerate(jobs):
+        ref = pd_train[b, 1].item()
+        curve = (history.mse[:, b, 1] / ref).tolist()
+        stopped = history.stopped_arms.get(b)
+        if stopped is not None:  # the rows after it stopped are NaN: the curve ends there
+            curve = [c for c in curve if math.isfinite(c)]
+        results.append({
+            "learner": learner, "condition": condition, "seed": seed, "key": key or config.job_key(),
+            "stopped": stopped, "mode_switch": mode_switch,
+            "pd_train_mse": pd_train[b].tolist(), "pd_test_mse": pd_test[b].tolist(),
+            "curve": curve, "train_rel": curve[-1] if curve else math.nan,
+            "reps_to_10x": _reps_until(curve, 0.1) if learner != "pd" else None,
+            "reps_to_100x": _reps_until(curve, 0.01) if learner != "pd" else None,
+            "ms_ff": _mean_joints(history.ms_ff[-1, b].tolist()), "ms_fb": _mean_joints(history.ms_fb[-1, b].tolist()),
+            "ms_total": _mean_joints(history.ms_total[-1, b].tolist()),
+        })  # fmt: skip
+    alive = [b for b in range(batch) if results[b]["stopped"] is None]
+    if alive:
+        test_mse = evaluation(model, tests)[:, 1]
+        gen = {c: evaluation(model, [f[c[0]][c[1]] for f in families])[:, 1] for c in cells}
+        # Weight errors of what was learned, before the payload: computed torque's
+        # weights are the truth itself, so it has none (as in run_job).
+        truth = plant.true_weights() if learner != "computed_torque" and model is not None else None
+        weight_error = (
+            None
+            if truth is None
+            else [
+                [((w.detach()[b] - t).norm() / t.norm()).item() for w, t in zip(model.weights, truth, strict=True)]
+                for b in range(batch)
+            ]
+        )
+        before = history.mse[-1, :, 1].clone()
+        arms.attach_payload(config.payload_mass)
+        n_after = config.payload_repetitions if (learns or learner == "direct_inverse") else 1
+        after = run(arms, model, pd, trains, n_after, opt if learns else None, reset=False,
+                    start_repetition=len(history), **quiet)  # fmt: skip
+        for b in alive:
+            r = results[b]
+            r["test_rel"] = test_mse[b].item() / pd_test[b, 1].item()
+            r["generalization"] = {str(sp): [gen[(sp, i)][b].item() / pd_family[(sp, i)][b].item()
+                                             for i in range(config.generalization_trajectories)]
+                                   for sp in config.speeds}  # fmt: skip
+            if weight_error is not None:
+                r["weight_rel_error"] = weight_error[b]
+            post = [v for v in after.mse[:, b, 1].tolist() if math.isfinite(v)]
+            ref = r["pd_train_mse"][1]
+            r["payload_curve"] = [v / ref for v in post]
+            r["payload_spike"] = post[0] / before[b].item() if post else math.nan
+            r["payload_recovery"] = _reps_until(post, RECOVERY_FACTOR * before[b].item()) if n_after > 1 else None
+            r["payload_recovery_2x"] = _reps_until(post, 2.0 * before[b].item()) if n_after > 1 else None
+            r["adapts"] = n_after > 1
+            r["stopped"] = after.stopped_arms.get(b)
+    plant.close()
+    wall = (time.perf_counter() - t0) / batch
+    for r in results:
+        r["wall_s"] = wall
+    return results
+
+
 def _cache_path(config: AblationConfig, learner: str, condition: str, seed: int) -> Path:
     return Path(config.logdir) / "cache" / f"{learner}-{condition}-seed{seed}.json"
 
@@ -339,11 +510,24 @@ def _load_cached(path: Path, key: str, config: AblationConfig | None = None, job
     return data
 
 
-def _job_to_cache(config: AblationConfig, key: str, learner: str, condition: str, seed: int) -> dict:
-    result = finite_json(run_job(config, learner, condition, seed, key))
-    atomic_write_json(_cache_path(config, learner, condition, seed), {**result, "sha256": _entry_digest(result)},
-                      indent=None)  # fmt: skip
+#: Learners by the cost of their work, slowest first (the MLP's jobs one by one; the
+#: batched learners' as one batch each, the RLS and NLMS ones the slowest of those).
+_COST_RANK = {name: i for i, name in enumerate(("mlp", "mlp_adam", "basis_rls", "basis_nlms", "basis_normalized",
+                                                 "basis", "direct_inverse", "computed_torque", "pd"))}  # fmt: skip
+
+
+def _to_cache(config: AblationConfig, result: dict) -> dict:
+    result = finite_json(result)
+    path = _cache_path(config, result["learner"], result["condition"], result["seed"])
+    atomic_write_json(path, {**result, "sha256": _entry_digest(result)}, indent=None)
     return result
+
+
+def _work_to_cache(config: AblationConfig, key: str, learner: str, jobs: list[tuple[str, int]]) -> list[dict]:
+    """One unit of work: a batch of one learner's jobs, or one job with no batched form."""
+    if learner in BATCHED_LEARNERS:
+        return [_to_cache(config, r) for r in run_jobs_batched(config, learner, jobs, key)]
+    return [_to_cache(config, run_job(config, learner, c, s, key)) for c, s in jobs]
 
 
 def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bool = False) -> dict:
@@ -382,23 +566,32 @@ def _run_ablation(config: AblationConfig, use_cache: bool, progress: bool) -> di
         # Over all jobs, the cached ones counted as done: the count and the ETA are the ablation's.
         bar = tqdm(total=len(jobs), initial=reused, unit="job", desc="ablation", dynamic_ncols=True)
 
-    def finished(job, result) -> None:
-        results[job] = result
+    def finished(done: list[dict]) -> None:
+        for result in done:
+            results[(result["learner"], result["condition"], result["seed"])] = result
         if bar is not None:
-            bar.set_postfix_str(f"{'-'.join(map(str, job))}: {result['wall_s']:.0f} s", refresh=False)
-            bar.update(1)
+            last = done[-1]
+            bar.set_postfix_str(f"{last['learner']}: {len(done)} job(s), {sum(r['wall_s'] for r in done):.0f} s",
+                                refresh=False)  # fmt: skip
+            bar.update(len(done))
 
+    # The batched learners' jobs as one batch each; the others one by one.
+    work = {}
+    for learner, condition, seed in todo:
+        group = learner if learner in BATCHED_LEARNERS else (learner, condition, seed)
+        work.setdefault(group, (learner, []))[1].append((condition, seed))
+    # Slow work first, so that the pool does not end waiting on one piece of it.
+    units = sorted(work.values(), key=lambda u: (_COST_RANK.get(u[0], len(_COST_RANK)), u[0], u[1]))
+    workers = min(workers, max(len(units), 1))
     try:
-        if todo and workers == 1:
-            for job in todo:
-                finished(job, _job_to_cache(config, key, *job))
-        elif todo:
-            # Slow jobs first, so that the pool does not end waiting on one of them.
-            todo.sort(key=lambda j: (not LEARNERS[j[0]] or LEARNERS[j[0]].get("model") != "mlp", j))
+        if units and workers == 1:
+            for learner, jobs_of in units:
+                finished(_work_to_cache(config, key, learner, jobs_of))
+        elif units:
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                futures = {pool.submit(_job_to_cache, config, key, *job): job for job in todo}
+                futures = [pool.submit(_work_to_cache, config, key, learner, jobs_of) for learner, jobs_of in units]
                 for fut in as_completed(futures):
-                    finished(futures[fut], fut.result())
+                    finished(fut.result())
     finally:
         if bar is not None:
             bar.close()

@@ -71,9 +71,9 @@ def summarize(config: AblationConfig, jobs: list[dict]) -> dict:
             rows.append(row)
     out = Path(config.logdir)
     tables = {
-        "table.md": _mainmarkdown_table(rows),
-        "rules.md": _rulesmarkdown_table(rows),
-        "generalization.md": _genmarkdown_table(config, rows),
+        "table.md": _main_table(rows),
+        "rules.md": _rules_table(rows),
+        "generalization.md": _gen_table(config, rows),
     }
     for name, text in tables.items():
         atomic_write_text(out / name, text)
@@ -89,7 +89,7 @@ def _recovery_cell(row: dict) -> str:
     return f"{_fmt(row['payload_recovery_2x'], integer=True)} / {_fmt(row['payload_recovery'], integer=True)}"
 
 
-def _mainmarkdown_table(rows: list[dict]) -> str:
+def _main_table(rows: list[dict]) -> str:
     columns = ["condition", "learner", "train MSE / PD", "test MSE / PD", "reps to 10x",
                "payload: reps to 2x / to 1.1x", "ms V_i (V²)", "ms V_f (V²)", "ms V (V²)"]  # fmt: skip
     body = [
@@ -100,7 +100,7 @@ def _mainmarkdown_table(rows: list[dict]) -> str:
     return markdown_table(columns, body)
 
 
-def _rulesmarkdown_table(rows: list[dict]) -> str:
+def _rules_table(rows: list[dict]) -> str:
     columns = ["condition", "rule", "reps to 10x", "reps to 100x", "final MSE / PD", "test MSE / PD",
                "payload: reps to 2x / to 1.1x", "weight error"]  # fmt: skip
     body = [
@@ -113,7 +113,7 @@ def _rulesmarkdown_table(rows: list[dict]) -> str:
     return markdown_table(columns, body)
 
 
-def _genmarkdown_table(config: AblationConfig, rows: list[dict]) -> str:
+def _gen_table(config: AblationConfig, rows: list[dict]) -> str:
     columns = ["condition", "learner", *(f"{s:g}x speed" for s in config.speeds)]
     body = [[r["condition"], r["learner"], *(_fmt(r["generalization"][str(s)]) for s in config.speeds)] for r in rows]
     return markdown_table(columns, body)

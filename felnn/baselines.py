@@ -82,9 +82,16 @@ def direct_inverse_learning(
     periods that the central difference spans. The update is the same rule (and
     optimizer) as FEL, with this error in place of V_f.
 
+    A :class:`felnn.BatchedPlant` runs B learners at once: ``model`` is then
+    ``BasisInverseDynamics(batch=B)``, ``feedback`` a :class:`felnn.BatchedPDController`
+    and ``trajectory`` one or B trajectories.
+
     Returns:
         A :class:`History` of the tracking under feedback alone (V_i is 0 in this mode).
     """
+    if getattr(plant, "batch", None) is not None:
+        return _direct_inverse_batched(plant, model, feedback, trajectory, repetitions, optimizer, start_repetition,
+                                       reset)  # fmt: skip
     if not isinstance(model, BasisInverseDynamics):
         raise ValueError(f"direct inverse learning here needs a BasisInverseDynamics, got {type(model).__name__}")
     if not (isinstance(repetitions, int) and repetitions > 0):
@@ -120,4 +127,49 @@ def direct_inverse_learning(
         if not all(torch.isfinite(w).all() for w in model.weights):
             hist.stopped = f"non-finite weights after repetition {start_repetition + r}"
             break
+    return hist
+
+
+def _direct_inverse_batched(plant, model, feedback, trajectory, repetitions, optimizer, start_repetition,
+                            reset) -> History:  # fmt: skip
+    """:func:`direct_inverse_learning` for B arms in lockstep, each learner on its own arm's data."""
+    batch = plant.batch
+    if not isinstance(model, BasisInverseDynamics) or model.batch != batch:
+        raise ValueError(f"a batched direct inverse learning needs BasisInverseDynamics(batch={batch})")
+    if not (isinstance(repetitions, int) and repetitions > 0):
+        raise ValueError(f"repetitions must be a positive integer, got {repetitions!r}")
+    trajs = [trajectory] * batch if isinstance(trajectory, Trajectory) else list(trajectory)
+    n_samples, n, dt = len(trajs[0]), trajs[0].n_joints, trajs[0].dt
+    q_des = torch.stack([t.q for t in trajs], 1)  # (N, B, n)
+    qd_des = torch.stack([t.qd for t in trajs], 1)
+    update = optimizer.batch_updater(list(model.weights))
+    if reset:
+        q = plant.reset(q_des[0], qd_des[0])
+        feedback.reset(q)
+    else:
+        q = plant.measure()
+    hist = History(n, batch=batch)
+    weights = [w.detach() for w in model.weights]
+    for r in range(repetitions):
+        qs, vs = [q], []
+        for k in range(n_samples):
+            v = feedback.compute(q_des[k], qd_des[k], q)
+            vs.append(v)
+            q = plant.step(v)
+            qs.append(q)
+        q_meas = torch.stack(qs)  # (N + 1, B, n)
+        v_app = torch.stack(vs)  # (N, B, n)
+        qd_act, qdd_act = _central_differences(q_meas[:-1], dt)
+        target = 0.5 * (v_app[:-2] + v_app[1:-1])
+        feats = model.features(q_meas[1:-2], qd_act, qdd_act)  # (N - 2, B, m) per joint
+        for k in range(target.shape[0]):
+            fk = [f[k] for f in feats]
+            error = target[k] - torch.stack([(f * w).sum(-1) for f, w in zip(fk, weights, strict=True)], -1)
+            update(fk, error)
+        mse = (q_des - q_meas[:-1]).square().mean(0)
+        ms_fb = v_app.square().mean(0)
+        hist.append(start_repetition + r, mse, torch.zeros_like(mse), ms_fb, ms_fb)
+        finite = torch.stack([torch.isfinite(w).all(-1) for w in weights]).all(0)
+        for b in (~finite).nonzero().flatten().tolist():
+            hist.stopped_arms.setdefault(b, f"non-finite weights after repetition {start_repetition + r}")
     return hist

@@ -527,12 +527,14 @@ class _BatchedLoop:
         se, sff, sfb, stot = (torch.zeros_like(q) for _ in range(4))
         trace = {"q": [], "v_ff": [], "v_fb": [], "v": []} if tracing else None
         alive_col = self.alive[:, None]
+        everyone = bool(self.alive.all())  # while true, no masking is needed
         for k in range(n_samples):
             v_fb = pd.compute(q_des[k], qd_des[k], q, qd_m)
             if self.delay:
                 self.delay.append(v_fb)
                 v_fb = self.delay.pop(0)
-            v_fb = torch.where(alive_col, v_fb, zero)
+            if not everyone:
+                v_fb = torch.where(alive_col, v_fb, zero)
             v_ff = source.voltage(k, v_fb)
             v = v_ff + v_fb
             e = q_des[k] - q
@@ -543,21 +545,24 @@ class _BatchedLoop:
             if tracing:
                 for key, val in (("q", q), ("v_ff", v_ff), ("v_fb", v_fb), ("v", v)):
                     trace[key].append(val.cpu())
-            v = torch.where(alive_col, v, zero)
-            bad = ~torch.isfinite(v).all(1)
+            if not everyone:
+                v = torch.where(alive_col, v, zero)
             k_next = (k + 1) % n_samples
-            if bad.any():
+            if not torch.isfinite(v).all():
+                bad = ~torch.isfinite(v).all(1)
                 self._stop(bad, f"non-finite voltage at repetition {rep}, step {k}", stopped, k_next)
-                alive_col = self.alive[:, None]
+                alive_col, everyone = self.alive[:, None], False
                 v = torch.where(alive_col, v, zero)
             q = plant.step(v)
             if self.measure_velocity is not None:
                 qd_m = self.measure_velocity()
-            err = (q - q_des[k_next]).abs()
-            diverged = self.alive & ~(err < DIVERGENCE_ERROR).all(1)
-            if diverged.any():
+            # A NaN compares false: non-finite angles count as diverged. Stopped arms
+            # are held at the desired state, so one comparison covers the batch.
+            within = (q - q_des[k_next]).abs() < DIVERGENCE_ERROR
+            if not within.all():
+                diverged = self.alive & ~within.all(1)
                 self._stop(diverged, f"diverged at repetition {rep}, step {k}", stopped, k_next)
-                alive_col = self.alive[:, None]
+                alive_col, everyone = self.alive[:, None], False
                 q = plant.measure()
                 if self.measure_velocity is not None:
                     qd_m = self.measure_velocity()

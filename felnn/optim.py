@@ -174,27 +174,31 @@ def nlms_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor,
     """:func:`nlms` for B weight vectors at once: ``param``, ``grad`` (B, m), ``feature``
     (B, m) or (m,); ``mu`` and ``eps`` a float or a (B, 1) tensor, one per learner."""
     weighted = feature if scale_sq is None else feature / scale_sq
-    energy = (feature * weighted).sum(-1, keepdim=True)
-    denominator = eps + energy
+    denominator = (feature * weighted).sum(-1, keepdim=True) + eps
     if scale_sq is not None:
         grad = grad.div(scale_sq)
-    # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0.
-    step = torch.where(denominator == 0.0, 0.0, -mu / torch.where(denominator == 0.0, 1.0, denominator))
+    step = -mu / denominator
+    # eps = 0 and a zero regressor: nothing to learn from, and no 0 / 0 (a rare case:
+    # one check, then the fix).
+    if not torch.isfinite(step).all():
+        step = torch.where(denominator == 0.0, 0.0, step)
     param.addcmul_(grad, step)
 
 
 def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, information: torch.Tensor, *,
-                forgetting, delta, regularized: bool, scale_sq: torch.Tensor | None) -> None:  # fmt: skip
+                forgetting, delta, regularized: bool, scale_sq: torch.Tensor | None,
+                scale: torch.Tensor | None = None) -> None:  # fmt: skip
     """:func:`rls` for B weight vectors at once: ``param``, ``grad`` (B, m), ``feature``
     (B, m) or (m,), ``information`` (B, m, m); ``forgetting`` and ``delta`` a float or a
-    (B, 1) tensor, one per learner."""
-    if scale_sq is None:
-        z, g = feature, grad
-    else:
-        s = scale_sq.sqrt()
-        z, g = feature / s, grad / s
-    if _native_rls(param, grad, z, information, forgetting, delta, regularized, None if scale_sq is None else s):
+    (B, 1) tensor, one per learner. ``scale`` may pass ``scale_sq.sqrt()`` made once.
+
+    On the CPU in float64 the C kernel of :mod:`felnn.native` does the arithmetic (the
+    same operations, vectorized across learners); elsewhere torch does."""
+    s = None if scale_sq is None else (scale if scale is not None else scale_sq.sqrt())
+    z = feature if s is None else feature / s
+    if _native_rls(param, grad, z, information, forgetting, delta, regularized, s):
         return
+    g = grad if s is None else grad / s
     z = z.expand_as(param)
     lam = forgetting if isinstance(forgetting, float) else forgetting[:, :, None]
     information.mul_(lam).add_(z[:, :, None] * z[:, None, :])
@@ -227,27 +231,43 @@ def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) 
     the information matrices in the kernel's layout. Returns whether it ran."""
     b, m = param.shape
     if not (param.device.type == "cpu" and param.dtype == torch.float64 and z.shape in ((m,), (b, m))
-            and (s is None or s.shape == (m,)) and information.stride() == (1, m * b, b)
+            and (s is None or s.shape in ((m,), (b, m))) and information.stride() == (1, m * b, b)
             and param.is_contiguous()):  # fmt: skip
         return False
     from felnn import native
 
-    kernel = native.function("rls_step", "felnn_rls_step", "iiipppipppp")
+    kernel = native.function("rls_step", "felnn_rls_step", "iiipppipippp")
     if kernel is None:
         return False
+    lam, ridge = _lam_ridge(forgetting, delta, regularized, b)
+    g, zc = grad.contiguous(), z.contiguous()
+    sc = None if s is None else s.contiguous()
+    status = kernel(b, m, 64, information.data_ptr(), param.data_ptr(), zc.data_ptr(), 0 if zc.ndim == 1 else m,
+                    None if sc is None else sc.data_ptr(), 0 if sc is None or sc.ndim == 1 else m, g.data_ptr(),
+                    lam.data_ptr(), ridge.data_ptr())  # fmt: skip
+    if status:
+        raise FloatingPointError(f"learner {status - 1}: the RLS information matrix is not positive definite")
+    return True
+
+
+_LAM_RIDGE: dict = {}
+
+
+def _lam_ridge(forgetting, delta, regularized: bool, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """lam and (1 - lam) / delta (0 unregularized) as contiguous (B,) float64 vectors,
+    kept for the same forgetting and delta objects (a rule passes the same every step)."""
+    entry = _LAM_RIDGE.get((id(forgetting), id(delta), regularized, b))
+    if entry is not None and entry[0] is forgetting and entry[1] is delta:
+        return entry[2], entry[3]
     lam = torch.as_tensor(forgetting, dtype=torch.float64).expand(b, 1).reshape(b).contiguous()
     if regularized:
         ridge = ((1.0 - lam) / torch.as_tensor(delta, dtype=torch.float64).expand(b, 1).reshape(b)).contiguous()
     else:
         ridge = torch.zeros(b, dtype=torch.float64)
-    g, zc = grad.contiguous(), z.contiguous()
-    sc = None if s is None else s.contiguous()
-    status = kernel(b, m, 64, information.data_ptr(), param.data_ptr(), zc.data_ptr(), 0 if zc.ndim == 1 else m,
-                                None if sc is None else sc.data_ptr(), g.data_ptr(), lam.data_ptr(),
-                                ridge.data_ptr())  # fmt: skip
-    if status:
-        raise FloatingPointError(f"learner {status - 1}: the RLS information matrix is not positive definite")
-    return True
+    if len(_LAM_RIDGE) > 64:
+        _LAM_RIDGE.clear()
+    _LAM_RIDGE[(id(forgetting), id(delta), regularized, b)] = (forgetting, delta, lam, ridge)
+    return lam, ridge
 
 
 def _per_learner(name: str, value, params: Sequence[torch.Tensor], check: Callable[[float], bool], rule: str):
@@ -407,13 +427,22 @@ class FeedbackErrorRule(Optimizer):
                 raise ValueError("every weight matrix must belong to this optimizer")
             if w.ndim != 2:
                 raise ValueError(f"batch_updater needs weights of shape (B, m), got {tuple(w.shape)}")
-        bound = [(w, *where[id(w)]) for w in weights]
-        kernel = self._kernel
+        updates = [self._bound_batch_kernel(w, *where[id(w)]) for w in weights]
 
         def update(features: Sequence[torch.Tensor], v_fb: torch.Tensor) -> None:
             with torch.no_grad():
-                for j, ((w, group, i), f) in enumerate(zip(bound, features, strict=True)):
-                    kernel(w, f * (-v_fb[:, j : j + 1]), f, group, i)
+                for j, (up, f) in enumerate(zip(updates, features, strict=True)):
+                    up(f, v_fb[:, j : j + 1])
+
+        return update
+
+    def _bound_batch_kernel(self, w: torch.Tensor, group: dict, i: int) -> Callable[[torch.Tensor, torch.Tensor], None]:
+        """``update(f, v)`` for one batched weight matrix, v the (B, 1) voltages: by
+        default :meth:`_kernel` on grad = f * (-v); a rule may bind its arguments once."""
+        kernel = self._kernel
+
+        def update(f: torch.Tensor, v: torch.Tensor) -> None:
+            kernel(w, f * (-v), f, group, i)
 
         return update
 
@@ -468,6 +497,15 @@ class FELOptimizer(FeedbackErrorRule):
     def _kernel(self, p, grad, f, group, i) -> None:
         fel(p, grad, **self._arguments(p, group, i))
 
+    def _bound_batch_kernel(self, w, group, i):
+        args = self._arguments(w, group, i)  # per-learner steps and scales, made once
+        wd = w.detach()
+
+        def update(f: torch.Tensor, v: torch.Tensor) -> None:
+            fel(wd, f * (-v), **args)
+
+        return update
+
     def _bound_kernel(self, w, group, i):
         if isinstance(group["tau"], torch.Tensor):
             return super()._bound_kernel(w, group, i)
@@ -520,6 +558,19 @@ class NLMSOptimizer(FeedbackErrorRule):
         _per_learner("regularizer eps", group["eps"], params, lambda v: math.isfinite(v) and v >= 0,
                      "must be non-negative")  # fmt: skip
         super()._check_group(group)
+
+    def _bound_batch_kernel(self, w, group, i):
+        mu, eps, scale_sq, wd = (
+            _column(group["mu"], w),
+            _column(group["eps"], w),
+            self._scale_sq(w, group, i),
+            w.detach(),
+        )
+
+        def update(f: torch.Tensor, v: torch.Tensor) -> None:
+            nlms_batched(wd, f * (-v), f, mu=mu, eps=eps, scale_sq=scale_sq)
+
+        return update
 
     def _kernel(self, p, grad, f, group, i) -> None:
         scale_sq = self._scale_sq(p, group, i)
@@ -589,6 +640,18 @@ class RLSOptimizer(FeedbackErrorRule):
             else:
                 state["R"] = eye / group["delta"]
         return state["R"]
+
+    def _bound_batch_kernel(self, w, group, i):
+        lam, delta = self._learner_columns(w, group)
+        info, scale_sq, wd, regularized = self._information(w, group), self._scale_sq(w, group, i), w.detach(), group[
+            "regularized"]  # fmt: skip
+        scale = None if scale_sq is None else scale_sq.sqrt()
+
+        def update(f: torch.Tensor, v: torch.Tensor) -> None:
+            rls_batched(wd, f * (-v), f, info, forgetting=lam, delta=delta, regularized=regularized,
+                        scale_sq=scale_sq, scale=scale)  # fmt: skip
+
+        return update
 
     def _learner_columns(self, p, group) -> tuple[torch.Tensor, torch.Tensor]:
         """The group's forgetting and delta as (B, 1) float64 columns, made again only

@@ -267,10 +267,13 @@ def _gains(configs, plant, name: str):
 
 
 def _summary(point: dict, key: str, mse: torch.Tensor, stopped: str | None, test_pd, test_mse, weight_error) -> dict:
-    """A point's plain-data result from its (R, n) curve."""
-    first, last = mse[0].tolist(), mse[-1].tolist()
-    mean_first, mean_last = sum(first) / len(first), sum(last) / len(last)
-    ratio = mean_last / mean_first if stopped is None and mean_first > 0 else None
+    """A point's plain-data result from its (R, n) curve (the repetitions it finished:
+    none if it stopped in the first)."""
+    first = mse[0].tolist() if len(mse) else None
+    last = mse[-1].tolist() if len(mse) else None
+    ratio = None
+    if stopped is None and first is not None and sum(first) > 0:
+        ratio = (sum(last) / len(last)) / (sum(first) / len(first))
     return {
         "schema": SWEEP_SCHEMA, "key": key, "point": point, "stopped": stopped,
         "mse_first": first, "mse_final": last, "final_over_first": ratio,
@@ -367,8 +370,6 @@ def _run_batched(sweep: SweepConfig, points, keys, configs, progress: RunCallbac
         mse = history.mse[:, b]
         stopped = history.stopped_arms.get(b)
         rows = mse if stopped is None else mse[torch.isfinite(mse).all(1)]
-        if rows.shape[0] == 0:
-            rows = torch.full((1, plant.dof), math.nan, dtype=torch.float64)
         results.append(_summary(point, key, rows, stopped,
                                 None if test_pd is None else test_pd[b], None if test_mse is None else test_mse[b],
                                 weight_error))  # fmt: skip

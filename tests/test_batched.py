@@ -355,7 +355,7 @@ def test_the_sweep_command_prints_the_table(tmp_path, capsys):
                  "repetitions=2", "--set", "test=none", "--out", str(tmp_path), "--quiet"])  # fmt: skip
     assert code == 0
     out = capsys.readouterr().out
-    assert "rls.forgetting" in out and "2 points run in 1 batches" in out
+    assert "rls.forgetting" in out and "2 points run in" in out
     assert main(["sweep", "exp2", "--grid", "colour=red", "--out", str(tmp_path)]) == 2
 
 

@@ -15,9 +15,10 @@
 #define FOR_A _Pragma("GCC ivdep") for (int a = 0; a < nb; ++a)
 
 int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *z, int z_stride, const double *s,
-                   const double *g, const double *lam, const double *ridge)
+                   int s_stride, const double *g, const double *lam, const double *ridge)
 {
-    /* z: (m,) shared by the batch (z_stride 0) or (B, m), one regressor per learner. */
+    /* z: (m,) shared by the batch (z_stride 0) or (B, m), one regressor per learner; s
+     * (the subsystem scales) likewise, or NULL for none. */
     double *L = malloc(sizeof(double) * (size_t)m * m * block);
     double *x = malloc(sizeof(double) * (size_t)m * block);
     double *zb = malloc(sizeof(double) * (size_t)m * block);
@@ -61,8 +62,8 @@ int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *
         /* R x = g / s: forward then backward substitution. */
         for (int j = 0; j < m; ++j) {
             double *xj = x + (size_t)j * block;
-            const double sj = s ? s[j] : 1.0;
-            for (int a = 0; a < nb; ++a) xj[a] = g[(size_t)(a0 + a) * m + j] / sj;
+            for (int a = 0; a < nb; ++a)
+                xj[a] = g[(size_t)(a0 + a) * m + j] / (s ? s[(size_t)(a0 + a) * s_stride + j] : 1.0);
             for (int k = 0; k < j; ++k) {
                 const double *ljk = L + ((size_t)j * m + k) * block, *xk = x + (size_t)k * block;
                 FOR_A xj[a] -= ljk[a] * xk[a];
@@ -81,8 +82,8 @@ int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *
         }
         for (int k = 0; k < m; ++k) {
             const double *xk = x + (size_t)k * block;
-            const double sk = s ? s[k] : 1.0;
-            for (int a = 0; a < nb; ++a) w[(size_t)(a0 + a) * m + k] -= xk[a] / sk;
+            for (int a = 0; a < nb; ++a)
+                w[(size_t)(a0 + a) * m + k] -= xk[a] / (s ? s[(size_t)(a0 + a) * s_stride + k] : 1.0);
         }
     }
 done:

@@ -282,8 +282,15 @@ class BatchedPlant:
             self._mass_row = np.array([k[0] for k in t.mass_keys], dtype=i32)
             self._mass_col = np.array([k[1] for k in t.mass_keys], dtype=i32)
             self._mass_mono = np.array([k[2] for k in t.mass_keys], dtype=i32)
-            # Blocks of arms sized so that the monomial buffer stays in the L2 cache.
-            self._block = int(max(4, min(64, (1 << 15) // max(len(t.parent), 1) // 4 * 4)))
+            ip = _int_pointer
+            # The kernel's fixed arguments (the tables live as long as this plant).
+            self._static_args = (
+                self.batch, self.dof, self._n_sub, self.physics_dt, 1.0 / self.coulomb_width, 0,
+                len(t.angles), ip(self._ang_ptr), ip(self._ang_idx), len(t.rates), ip(self._rate_ptr),
+                ip(self._rate_idx), len(t.parent), ip(self._parent), ip(self._atom),
+                t.n_bias, ip(self._bias_row), ip(self._bias_mono),
+                t.n_mass, ip(self._mass_row), ip(self._mass_col), ip(self._mass_mono),
+            )  # fmt: skip
             return
 
         def sums(groups):
@@ -434,27 +441,19 @@ class BatchedPlant:
         if not torch.isfinite(v).all():
             b = int((~torch.isfinite(v)).any(1).nonzero()[0])
             raise ValueError(f"voltage must be finite, got {v[b].tolist()!r} for arm {b}")
-        v = torch.maximum(torch.minimum(v, self._vmax_dev), -self._vmax_dev)
+        v = torch.clamp(v, -self._vmax_dev, self._vmax_dev)
         self._last = v
         cv = self._gain_dev * v
         if self._native:
-            self._native_period(np.ascontiguousarray(cv.cpu().numpy()))
+            self._native_period(cv.cpu().contiguous())
         else:
             self._torch_period(cv)
         self._steps += self._n_sub
         return self.measure()
 
-    def _native_period(self, cv: np.ndarray) -> None:
-        t = self._tables
-        ip, dp = _int_pointer, native.as_pointer
-        status = _kernel()(
-            self.batch, self.dof, self._n_sub, self.physics_dt, 1.0 / self.coulomb_width, self._block,
-            len(t.angles), ip(self._ang_ptr), ip(self._ang_idx), len(t.rates), ip(self._rate_ptr), ip(self._rate_idx),
-            len(t.parent), ip(self._parent), ip(self._atom),
-            t.n_bias, ip(self._bias_row), ip(self._bias_mono),
-            t.n_mass, ip(self._mass_row), ip(self._mass_col), ip(self._mass_mono),
-            dp(self._coef_np), dp(cv), dp(self._q), dp(self._qd),
-        )  # fmt: skip
+    def _native_period(self, cv: torch.Tensor) -> None:
+        dp = native.as_pointer
+        status = _kernel()(*self._static_args, dp(self._coef_np), cv.data_ptr(), dp(self._q), dp(self._qd))
         if status:
             raise FloatingPointError(
                 f"arm {status - 1}: A + M(q) is not positive definite at q = {self._q[status - 1].tolist()} "
