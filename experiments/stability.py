@@ -27,39 +27,46 @@ SWEEPS = {
     "rls_delta": ("rls", "rls.delta", [0.003, 0.03, 0.3, 3.0], {}),
 }
 
-ap = argparse.ArgumentParser()
-ap.add_argument("--out", default="runs/stability")
-ap.add_argument("--repetitions", type=int, default=10)
-args = ap.parse_args()
-out = Path(args.out)
-out.mkdir(parents=True, exist_ok=True)
 
-train = felnn.training_pattern()
-rows = []
-for condition in ("exp2", "exp3"):
-    base = ExperimentConfig.preset(condition)
-    with felnn.PumaPlant() as plant:
-        pd_mse = felnn.run(plant, None, felnn.PDController(base.kp, base.kd), train, 1).mse[0, 1].item()
-    for name, (rule, key, values, fixed) in SWEEPS.items():
-        sweep = felnn.SweepConfig(condition, grid={key: values}, out=str(out / f"{condition}-{name}"),
-                                  settings={"rule": rule, **fixed, "repetitions": args.repetitions, "test": None})  # fmt: skip
-        for point in felnn.run_sweep(sweep)["points"]:
-            value = point["point"][key]
-            row = {
-                "condition": condition, "rule": rule,
-                "setting": ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
-                "stable": point["stopped"] is None, "repetitions_done": len(point["curve"]),
-                "last_mse_over_pd": point["curve"][-1][1] / pd_mse if point["stopped"] is None else None,
-                "stopped": point["stopped"],
-            }  # fmt: skip
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+def main() -> None:
+    # A function under a main guard: the sweep's worker processes import this file.
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="runs/stability")
+    ap.add_argument("--repetitions", type=int, default=10)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
 
-lines = ["| condition | rule | setting | outcome | last MSE / PD |", "|---|---|---|---|---|"]
-for r in rows:
-    outcome = "stable" if r["stable"] else f"stopped in repetition {r['repetitions_done'] + 1}"
-    last = "-" if r["last_mse_over_pd"] is None else f"{r['last_mse_over_pd']:.3g}"
-    lines.append(f"| {r['condition']} | {r['rule']} | {r['setting']} | {outcome} | {last} |")
-atomic_write_text(out / "stability.md", "\n".join(lines) + "\n")
-atomic_write_json(out / "stability.json", rows)
-print("\n".join(lines))
+    train = felnn.training_pattern()
+    rows = []
+    for condition in ("exp2", "exp3"):
+        base = ExperimentConfig.preset(condition)
+        with felnn.PumaPlant() as plant:
+            pd_mse = felnn.run(plant, None, felnn.PDController(base.kp, base.kd), train, 1).mse[0, 1].item()
+        for name, (rule, key, values, fixed) in SWEEPS.items():
+            sweep = felnn.SweepConfig(condition, grid={key: values}, out=str(out / f"{condition}-{name}"),
+                                      settings={"rule": rule, **fixed, "repetitions": args.repetitions, "test": None})  # fmt: skip
+            for point in felnn.run_sweep(sweep)["points"]:
+                value = point["point"][key]
+                row = {
+                    "condition": condition, "rule": rule,
+                    "setting": ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in {key: value, **fixed}.items()),
+                    "stable": point["stopped"] is None, "repetitions_done": len(point["curve"]),
+                    "last_mse_over_pd": point["curve"][-1][1] / pd_mse if point["stopped"] is None else None,
+                    "stopped": point["stopped"],
+                }  # fmt: skip
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+
+    lines = ["| condition | rule | setting | outcome | last MSE / PD |", "|---|---|---|---|---|"]
+    for r in rows:
+        outcome = "stable" if r["stable"] else f"stopped in repetition {r['repetitions_done'] + 1}"
+        last = "-" if r["last_mse_over_pd"] is None else f"{r['last_mse_over_pd']:.3g}"
+        lines.append(f"| {r['condition']} | {r['rule']} | {r['setting']} | {outcome} | {last} |")
+    atomic_write_text(out / "stability.md", "\n".join(lines) + "\n")
+    atomic_write_json(out / "stability.json", rows)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

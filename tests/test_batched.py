@@ -359,13 +359,50 @@ def test_the_sweep_command_prints_the_table(tmp_path, capsys):
     assert main(["sweep", "exp2", "--grid", "colour=red", "--out", str(tmp_path)]) == 2
 
 
-@pytest.mark.slow
-def test_the_ray_backend_equals_the_local_one(tmp_path):
-    pytest.importorskip("ray")
+@pytest.fixture
+def local_ray():
+    """A local Ray instance with 2 CPUs, for the test's duration."""
+    import sys
+
+    ray = pytest.importorskip("ray")
+    # Ray's workers cannot import this test module: its functions travel by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+    ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+
+
+def test_the_ray_backend_equals_the_local_one(tmp_path, local_ray):
     local = run_sweep(_small_sweep(tmp_path / "local", seeds=1), workers=1)
     with_ray = run_sweep(_small_sweep(tmp_path / "ray", seeds=1), backend="ray")
+    assert with_ray["backend"] == "ray" and with_ray["batches"] == 2
     assert [p["curve"] for p in local["points"]] == [p["curve"] for p in with_ray["points"]]
-    assert with_ray["backend"] == "ray"
+    assert [p["test_mse"] for p in local["points"]] == [p["test_mse"] for p in with_ray["points"]]
+    # The cache is the output folder's: a second run reuses every point.
+    assert run_sweep(_small_sweep(tmp_path / "ray", seeds=1), backend="ray")["points_run"] == 0
+
+
+def _dies_once(spec):
+    """A batch whose first attempt kills its worker process (as a lost node would)."""
+    import os
+    from pathlib import Path
+
+    marker = Path(spec["sweep"]["out"]) / f"died-{spec['keys'][0]}"
+    if not marker.exists():
+        marker.write_text("died")
+        os._exit(1)
+    return run_batch(spec)
+
+
+def test_a_ray_task_whose_worker_dies_is_retried(tmp_path, local_ray):
+    from felnn.sweep_ray import ray_map
+
+    sweep = _small_sweep(tmp_path, grid={"kp": [20.0, 60.0]}, seeds=1)
+    points = sweep.points()
+    spec = {"sweep": sweep.__dict__, "points": points, "keys": [sweep.key(p) for p in points]}
+    (results,) = list(ray_map(_dies_once, [spec], retries=2))
+    assert [r["curve"] for r in results] == [r["curve"] for r in run_batch(spec)]
 
 
 @pytest.mark.slow
