@@ -29,6 +29,7 @@ _EXPORTS = {
     "run_sweep": "felnn.sweep",
     "AblationConfig": "felnn.ablation",
     "BasisInverseDynamics": "felnn.models",
+    "BatchedMLP": "felnn.models",
     "ComputedTorque": "felnn.baselines",
     "ExperimentConfig": "felnn.experiments",
     "FELController": "felnn.control",
@@ -73,6 +74,7 @@ __all__ = [
     "AblationConfig",
     "ArmPlant",
     "BasisInverseDynamics",
+    "BatchedMLP",
     "BatchedPDController",
     "BatchedPlant",
     "ComputedTorque",
@@ -146,7 +148,7 @@ if TYPE_CHECKING:  # static tools see the real imports
     from felnn.features import table1_features
     from felnn.kinematics import Kinematics
     from felnn.learning import History, RunCallback, run
-    from felnn.models import MODELS, BasisInverseDynamics, MLPInverseDynamics, Table1Basis, make_model
+    from felnn.models import MODELS, BasisInverseDynamics, BatchedMLP, MLPInverseDynamics, Table1Basis, make_model
     from felnn.optim import (
         RULES,
         FeedbackErrorRule,

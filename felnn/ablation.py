@@ -1,8 +1,12 @@
 """The ablation: every learner and baseline, under Exp II and Exp III gains, over seeds.
 
-One job is one (learner, condition, seed). It runs on a fresh plant, in its own
-process, and writes ``<logdir>/cache/<learner>-<condition>-seed<seed>.json`` when it
-finishes, so an interrupted ablation resumes where it stopped. A job:
+One job is one (learner, condition, seed). All the jobs of one learner run together,
+as one batch of arms on :class:`felnn.BatchedPlant` (:func:`run_jobs_batched`; each arm
+on its own seed's patterns, with its condition's gains), one batch per process; each
+job writes ``<logdir>/cache/<learner>-<condition>-seed<seed>.json`` when its batch
+finishes, so an interrupted ablation resumes where it stopped. :func:`run_job` runs
+one job alone on the PyBullet plant, the reference the batches are tested against. A
+job:
 
 1. perturbs the training and test patterns by a seeded constant offset of the joint
    angles, and seeds the model initialization (MLP);
@@ -39,7 +43,8 @@ from felnn.config import PRESETS, ExperimentConfig
 from felnn.control import PDController
 from felnn.experiments import evaluate
 from felnn.learning import run
-from felnn.models import BasisInverseDynamics
+from felnn.models import BasisInverseDynamics, BatchedMLP
+from felnn.optim import make_optimizer
 from felnn.plant.puma import PAPER_PAYLOAD
 from felnn.reports import RECOVERY_FACTOR, first_at_or_below, relative_weight_error
 from felnn.storage import RunLock, atomic_write_json, finite_json
@@ -279,10 +284,8 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
     return result
 
 
-#: Learners whose jobs run batched (:func:`run_jobs_batched`): every (condition, seed) of
-#: one learner as one :class:`felnn.BatchedPlant`. The MLP's jobs run one by one.
-BATCHED_LEARNERS = ("pd", "computed_torque", "direct_inverse", "basis", "basis_normalized", "basis_nlms",
-                    "basis_rls")  # fmt: skip
+#: Learners :func:`run_jobs_batched` runs: all of them.
+BATCHED_LEARNERS = tuple(LEARNERS)
 
 
 def _batched_evaluation(model, trajectories: list[Trajectory], kp, kd, dt: float) -> torch.Tensor:
@@ -302,7 +305,6 @@ def _batched_evaluation(model, trajectories: list[Trajectory], kp, kd, dt: float
 def _batched_rule(exp: ExperimentConfig, model: BasisInverseDynamics, trains: list[Trajectory]):
     """``make_learning_rule`` for a batched model whose arms train on their own
     patterns: each learner's scales from its own pattern, as a job alone has them."""
-    from felnn.optim import make_optimizer
 
     if exp.rule == "paper":
         return make_optimizer("paper", model.parameters(), tau=exp.tau_for(model), dt=exp.control_dt)
@@ -368,6 +370,18 @@ def run_jobs_batched(config: AblationConfig, learner: str, jobs: list[tuple[str,
             for w, t in zip(model.weights, plant.true_weights(), strict=True):
                 w.copy_(t.expand_as(w))
         history = run(arms, model, pd, trains, 2, **quiet)
+    elif learner in ("mlp", "mlp_adam"):
+        # Each network initialized under its own job's seed, as run_job does.
+        nets = []
+        for _, seed in jobs:
+            torch.manual_seed(seed)
+            nets.append(make_model_for(exp))
+        model = BatchedMLP.stack(nets)
+        if exp.rule == "adam":
+            opt = torch.optim.Adam(model.parameters(), **exp.adam)
+        else:
+            opt = make_optimizer("paper", model.parameters(), tau=exp.tau_for(nets[0]), dt=dt)
+        history = run(arms, model, pd, trains, config.repetitions, opt, **quiet)
     elif learner == "direct_inverse":
         model = BasisInverseDynamics(batch=batch)
         opt = _batched_rule(dataclasses.replace(exp, rule="normalized"), model, trains)
@@ -404,7 +418,9 @@ def run_jobs_batched(config: AblationConfig, learner: str, jobs: list[tuple[str,
         gen = {c: evaluation(model, [f[c[0]][c[1]] for f in families])[:, 1] for c in cells}
         # Weight errors of what was learned, before the payload: computed torque's
         # weights are the truth itself, so it has none (as in run_job).
-        truth = plant.true_weights() if learner != "computed_torque" and model is not None else None
+        truth = (
+            plant.true_weights() if learner != "computed_torque" and isinstance(model, BasisInverseDynamics) else None
+        )
         weight_error = (
             None
             if truth is None
@@ -510,8 +526,7 @@ def _load_cached(path: Path, key: str, config: AblationConfig | None = None, job
     return data
 
 
-#: Learners by the cost of their work, slowest first (the MLP's jobs one by one; the
-#: batched learners' as one batch each, the RLS and NLMS ones the slowest of those).
+#: Learners by the cost of their batch, slowest first.
 _COST_RANK = {name: i for i, name in enumerate(("mlp", "mlp_adam", "basis_rls", "basis_nlms", "basis_normalized",
                                                  "basis", "direct_inverse", "computed_torque", "pd"))}  # fmt: skip
 
@@ -524,10 +539,8 @@ def _to_cache(config: AblationConfig, result: dict) -> dict:
 
 
 def _work_to_cache(config: AblationConfig, key: str, learner: str, jobs: list[tuple[str, int]]) -> list[dict]:
-    """One unit of work: a batch of one learner's jobs, or one job with no batched form."""
-    if learner in BATCHED_LEARNERS:
-        return [_to_cache(config, r) for r in run_jobs_batched(config, learner, jobs, key)]
-    return [_to_cache(config, run_job(config, learner, c, s, key)) for c, s in jobs]
+    """One unit of work: a batch of one learner's jobs."""
+    return [_to_cache(config, r) for r in run_jobs_batched(config, learner, jobs, key)]
 
 
 def run_ablation(config: AblationConfig, *, use_cache: bool = True, progress: bool = False) -> dict:
@@ -575,11 +588,10 @@ def _run_ablation(config: AblationConfig, use_cache: bool, progress: bool) -> di
                                 refresh=False)  # fmt: skip
             bar.update(len(done))
 
-    # The batched learners' jobs as one batch each; the others one by one.
+    # Each learner's jobs as one batch.
     work = {}
     for learner, condition, seed in todo:
-        group = learner if learner in BATCHED_LEARNERS else (learner, condition, seed)
-        work.setdefault(group, (learner, []))[1].append((condition, seed))
+        work.setdefault(learner, (learner, []))[1].append((condition, seed))
     # Slow work first, so that the pool does not end waiting on one piece of it.
     units = sorted(work.values(), key=lambda u: (_COST_RANK.get(u[0], len(_COST_RANK)), u[0], u[1]))
     workers = min(workers, max(len(units), 1))

@@ -159,16 +159,24 @@ def _sweep(args) -> int:
         summary = run_sweep(sweep, backend=args.backend, workers=args.workers, address=args.address,
                             use_cache=not args.no_cache, progress=not args.quiet)  # fmt: skip
     except KeyboardInterrupt:
-        print(f"\nfelnn: interrupted; finished points are cached in {Path(sweep.out) / 'points'}", file=sys.stderr)
-        return 130
-    out = Path(sweep.out)
+        return _interrupted_with_cache(Path(sweep.out) / "points", "points")
+    footer = (f"{summary['points_run']} points run in {summary['batches']} batches ({summary['backend']}), "
+              f"{summary['points_reused']} reused from the cache, {summary['wall_s']:.1f} s")  # fmt: skip
+    return _report(args, Path(sweep.out), {k: summary[k] for k in ("cells", "points_run", "points_reused")}, footer)
+
+
+def _interrupted_with_cache(cache: Path, what: str) -> int:
+    print(f"\nfelnn: interrupted; finished {what} are cached in {cache}", file=sys.stderr)
+    return 130
+
+
+def _report(args, out: Path, fields: dict, footer: str) -> int:
+    """Print ``<out>/table.md`` and ``footer``, or (``--json``) ``fields`` as JSON."""
     if args.json:
-        print(json.dumps(finite_json({"cells": summary["cells"], "points_run": summary["points_run"],
-                                      "points_reused": summary["points_reused"], "outputs": str(out)}), indent=1))  # fmt: skip
+        print(json.dumps(finite_json({**fields, "outputs": str(out)}), indent=1))
         return 0
     print((out / "table.md").read_text())
-    print(f"{summary['points_run']} points run in {summary['batches']} batches ({summary['backend']}), "
-          f"{summary['points_reused']} reused from the cache, {summary['wall_s']:.1f} s; outputs in {out}")  # fmt: skip
+    print(f"{footer}; outputs in {out}")
     return 0
 
 
@@ -194,16 +202,9 @@ def _ablate(args) -> int:
     try:
         summary = run_ablation(config, use_cache=not args.no_cache, progress=not args.quiet)
     except KeyboardInterrupt:
-        print(f"\nfelnn: interrupted; finished jobs are cached in {Path(config.logdir) / 'cache'}", file=sys.stderr)
-        return 130
-    out = Path(config.logdir)
-    if args.json:
-        print(json.dumps(finite_json({"rows": summary["rows"], "jobs_run": summary["jobs_run"],
-                                      "jobs_reused": summary["jobs_reused"], "outputs": str(out)}), indent=1))  # fmt: skip
-        return 0
-    print((out / "table.md").read_text())
-    print(f"{summary['jobs_run']} jobs run, {summary['jobs_reused']} reused from the cache; outputs in {out}")
-    return 0
+        return _interrupted_with_cache(Path(config.logdir) / "cache", "jobs")
+    footer = f"{summary['jobs_run']} jobs run, {summary['jobs_reused']} reused from the cache"
+    return _report(args, Path(config.logdir), {k: summary[k] for k in ("rows", "jobs_run", "jobs_reused")}, footer)
 
 
 def _run(args) -> int:

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from felnn.control import FELController, PDController
-from felnn.models import BasisInverseDynamics
+from felnn.models import BasisInverseDynamics, BatchedMLP
 from felnn.optim import FeedbackErrorRule, fel_backward
 from felnn.tensorboard import log_repetition, weight_tags
 from felnn.trajectory import Trajectory
@@ -452,6 +452,14 @@ class _BatchedFastBasis:
         return v_ff
 
 
+class _BatchedFixedVoltages:
+    def __init__(self, v_ff: torch.Tensor) -> None:
+        self.v_ff = v_ff  # (N, B, n)
+
+    def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
+        return self.v_ff[k]
+
+
 class _BatchedFixed:
     def __init__(self, model, inputs, index, device) -> None:
         pick = torch.zeros(model.batch, dtype=torch.long) if index is None else index
@@ -463,6 +471,25 @@ class _BatchedFixed:
 
     def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
         return self.v_ff[k]
+
+
+class _BatchedAutograd:
+    """B learners of any batched model (e.g. :class:`felnn.models.BatchedMLP`): each
+    arm's V_f backpropagated as its learner's output error, every sample."""
+
+    def __init__(self, model, inputs, index, optimizer, device) -> None:
+        self.model, self.optimizer = model, optimizer
+        self.inputs = [x.to(device) for x in inputs]  # (N, U, n)
+        self.index = None if index is None else index.to(device)
+
+    def voltage(self, k: int, v_fb: torch.Tensor) -> torch.Tensor:
+        x = [a[k, 0] if self.index is None else a[k].index_select(0, self.index) for a in self.inputs]
+        v_ff_t = self.model(*x)  # (B, n)
+        v_ff = v_ff_t.detach().to(torch.float64).clone()
+        self.optimizer.zero_grad(set_to_none=True)
+        fel_backward(v_ff_t, v_fb.to(v_ff_t.dtype))
+        self.optimizer.step()
+        return v_ff
 
 
 def _distinct(trajectories: list[Trajectory]):
@@ -479,9 +506,22 @@ def _distinct(trajectories: list[Trajectory]):
 def _batched_feedforward(model, optimizer, trajectories: list[Trajectory], batch: int, n: int, device):
     if model is None:
         return _BatchedNoFeedforward(batch, n, device)
+    if isinstance(model, BatchedMLP):
+        if model.batch != batch:
+            raise ValueError(f"a batched plant of {batch} arms needs a batched model of {batch}, got {model.batch}")
+        p0 = next(iter(model.parameters()))
+        inputs, index = _distinct(trajectories)
+        inputs = [x.to(p0.dtype) for x in inputs]
+        if optimizer is None:
+            with torch.no_grad():
+                pick = torch.zeros(batch, dtype=torch.long) if index is None else index
+                v = model(*[x.index_select(1, pick) for x in inputs])  # (N, B, n)
+            return _BatchedFixedVoltages(v.to(device=device, dtype=torch.float64))
+        return _BatchedAutograd(model, inputs, index, optimizer, device)
     if not isinstance(model, BasisInverseDynamics) or model.batch != batch:
         raise ValueError(
-            f"a batched plant of {batch} arms needs BasisInverseDynamics(batch={batch}) (or None), got "
+            f"a batched plant of {batch} arms needs BasisInverseDynamics(batch={batch}), a BatchedMLP of {batch} (or "
+            f"None), got "
             f"{type(model).__name__}"
             + (f" with batch={model.batch}" if isinstance(model, BasisInverseDynamics) else "")
         )

@@ -15,7 +15,7 @@ from torch import nn
 
 from felnn.features import DEFAULT_SIGN_WIDTH, TABLE1_SIZES, table1_features, table1_names
 
-__all__ = ["MODELS", "BasisInverseDynamics", "MLPInverseDynamics", "Table1Basis", "make_model"]
+__all__ = ["MODELS", "BasisInverseDynamics", "BatchedMLP", "MLPInverseDynamics", "Table1Basis", "make_model"]
 
 
 class Table1Basis:
@@ -239,6 +239,75 @@ class MLPInverseDynamics(nn.Module):
     def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
         """Feedforward voltage V_i (V), shape (..., n)."""
         return self.output_scale * self.output(self.activation(self.hidden(self.encode(q_d, qd_d, qdd_d))))
+
+
+class BatchedMLP(nn.Module):
+    """B independent :class:`MLPInverseDynamics` in one module, for a
+    :class:`felnn.BatchedPlant`: each layer's weights carry a leading batch dimension
+    (grouped weights), and learner b's output depends on its own weights only, so the
+    feedback voltage of arm b, backpropagated, reaches learner b's weights alone. Any
+    elementwise rule (:class:`felnn.FELOptimizer`, Adam) then steps every learner as its
+    own.
+
+    Build it with :meth:`stack` from B single networks (their initializations, e.g.
+    each under its own seed).
+
+    Attributes:
+        hidden_weight, hidden_bias, output_weight, output_bias: (B, H, inputs), (B, H),
+            (B, n, H), (B, n).
+        batch: B.
+    """
+
+    def __init__(self, template: MLPInverseDynamics, batch: int) -> None:
+        super().__init__()
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch must be a positive integer, got batch={batch!r}")
+        self.batch = batch
+        # The encoding, activation and scales; not a submodule, so that its own weights
+        # (unused) are not among this module's parameters.
+        object.__setattr__(self, "template", template)
+        lin1, lin2 = template.hidden, template.output
+        self.hidden_weight = nn.Parameter(lin1.weight.detach().expand(batch, *lin1.weight.shape).clone())
+        self.hidden_bias = nn.Parameter(lin1.bias.detach().expand(batch, *lin1.bias.shape).clone())
+        self.output_weight = nn.Parameter(lin2.weight.detach().expand(batch, *lin2.weight.shape).clone())
+        self.output_bias = nn.Parameter(lin2.bias.detach().expand(batch, *lin2.bias.shape).clone())
+
+    @classmethod
+    def stack(cls, models: Sequence[MLPInverseDynamics]) -> BatchedMLP:
+        """One batched module of B networks of the same architecture."""
+        models = list(models)
+        if not models or not all(isinstance(m, MLPInverseDynamics) for m in models):
+            raise ValueError("stack needs a non-empty sequence of MLPInverseDynamics")
+        first = models[0]
+        same = ("n_joints", "encoding", "velocity_scale", "acceleration_scale", "output_scale")
+        for i, m in enumerate(models):
+            if any(getattr(m, k) != getattr(first, k) for k in same) or m.hidden.weight.shape != first.hidden.weight.shape \
+                    or type(m.activation) is not type(first.activation):  # fmt: skip
+                raise ValueError(f"models[{i}] differs in architecture from models[0]")
+        out = cls(first, len(models))
+        with torch.no_grad():
+            for name, get in (
+                ("hidden_weight", lambda m: m.hidden.weight),
+                ("hidden_bias", lambda m: m.hidden.bias),
+                ("output_weight", lambda m: m.output.weight),
+                ("output_bias", lambda m: m.output.bias),
+            ):
+                getattr(out, name).copy_(torch.stack([get(m).detach() for m in models]))  # fmt: skip
+        return out
+
+    @property
+    def n_joints(self) -> int:
+        return self.template.n_joints
+
+    def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
+        """V_i (V), (..., B, n): inputs (..., n) shared by all learners or (..., B, n)."""
+        x = self.template.encode(q_d, qd_d, qdd_d)
+        if x.shape[-2:-1] != (self.batch,):
+            x = x.unsqueeze(-2).expand(*x.shape[:-1], self.batch, x.shape[-1])
+        # Elementwise products and sums over the last dimension: learner b's numbers
+        # come from its own weights alone, whatever the batch.
+        h = self.template.activation((x.unsqueeze(-2) * self.hidden_weight).sum(-1) + self.hidden_bias)
+        return self.template.output_scale * ((h.unsqueeze(-2) * self.output_weight).sum(-1) + self.output_bias)
 
 
 #: Model choice by name.

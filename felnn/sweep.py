@@ -12,8 +12,8 @@ A point's numbers depend only on its own config: learner b sees only arm b's sig
 so a point gives the same bits alone as in any batch (tested). Seeds matter where a
 config uses them: the MLP's initialization, and, with ``perturbation`` > 0, a seeded
 constant offset of the training and test patterns (as in the ablation) so that seeds
-sample nearby movements. Points of the MLP or Adam, which have no batched form, run
-one by one on the PyBullet plant.
+sample nearby movements. MLP points run as a :class:`felnn.BatchedMLP`, each network
+initialized under its own point's seed.
 
 Backends: ``"local"`` (the default: a process pool on this machine) and ``"ray"``
 (:func:`felnn.sweep_ray.ray_map`; tasks that die are retried). Both run the same
@@ -190,8 +190,6 @@ class SweepConfig:
             for name in BATCHABLE:
                 fixed.pop(name, None)
             fixed.pop("seed", None)  # a batch's arms may follow their own seed's patterns
-            if not _batchable(cfg):
-                fixed["_alone"] = json.dumps(point, sort_keys=True, default=str)  # runs one by one
             if not _batchable_tau(cfg):
                 fixed["tau"] = cfg.tau  # "table2" or per-weight lists: one for the whole batch
             groups.setdefault(json.dumps(fixed, sort_keys=True, default=str), []).append(point)
@@ -306,26 +304,19 @@ def run_batch(spec: dict, report: Callable[[float], object] | None = None) -> li
     configs = [sweep.config(p) for p in points]
     c0 = configs[0]
     t0 = time.perf_counter()
-    if not _batchable(c0):
-        results = [_run_alone(sweep, p, k, c, _Report(report, 1, c.repetitions))
-                   for p, k, c in zip(points, keys, configs, strict=True)]  # fmt: skip
-    else:
-        results = _run_batched(sweep, points, keys, configs, _Report(report, len(points), c0.repetitions))
+    results = _run_batched(sweep, points, keys, configs, _Report(report, len(points), c0.repetitions))
     wall = time.perf_counter() - t0
     for r in results:
         r["batch_size"], r["batch_wall_s"] = len(points), wall
     return results
 
 
-def _batchable(cfg: ExperimentConfig) -> bool:
-    return cfg.model == "basis" and cfg.rule != "adam"
-
-
 def _run_batched(sweep: SweepConfig, points, keys, configs, progress: RunCallback) -> list[dict]:
     from felnn.builders import make_model_for, make_plant
     from felnn.control import BatchedPDController, FELController
     from felnn.learning import run
-    from felnn.models import BasisInverseDynamics
+    from felnn.models import BasisInverseDynamics, BatchedMLP
+    from felnn.optim import make_optimizer
     from felnn.plant import BatchedPlant
 
     c0, batch = configs[0], len(configs)
@@ -339,10 +330,22 @@ def _run_batched(sweep: SweepConfig, points, keys, configs, progress: RunCallbac
     seeds = [p["seed"] if sweep.perturbation else 0 for p in points]
     train = [patterns[s][0] for s in seeds]
     test = [patterns[s][1] for s in seeds] if c0.test is not None else None
-    model = BasisInverseDynamics(make_model_for(c0, plant).basis, batch=batch)
-    # The normalizing scales come from the preset's own training pattern, the same for
-    # every arm (a seed's offset must not change its learner's step sizes).
-    rule = _batched_rule(configs, model, _patterns(c0, plant, 0.0, 0)[0])
+    if c0.model == "mlp":
+        # Each network initialized under its own point's seed, as a run alone would be.
+        nets = []
+        for c in configs:
+            torch.manual_seed(c.seed)
+            nets.append(make_model_for(c, plant))
+        model = BatchedMLP.stack(nets)
+        if c0.rule == "adam":
+            rule = torch.optim.Adam(model.parameters(), **c0.adam)
+        else:
+            rule = make_optimizer("paper", model.parameters(), tau=float(c0.mlp_tau), dt=c0.control_dt)
+    else:
+        model = BasisInverseDynamics(make_model_for(c0, plant).basis, batch=batch)
+        # The normalizing scales come from the preset's own training pattern, the same
+        # for every arm (a seed's offset must not change its learner's step sizes).
+        rule = _batched_rule(configs, model, _patterns(c0, plant, 0.0, 0)[0])
     kp, kd = _gains(configs, plant, "kp"), _gains(configs, plant, "kd")
 
     def feedback():
@@ -360,7 +363,7 @@ def _run_batched(sweep: SweepConfig, points, keys, configs, progress: RunCallbac
     if test is not None:
         test_pd = _evaluate(arms, None, feedback(), test, c0)
         test_mse = _evaluate(arms, model, feedback(), test, c0)
-    truth = plant.true_weights() if c0.payload_at is None else None
+    truth = plant.true_weights() if c0.payload_at is None and c0.model == "basis" else None
     results = []
     for b, (point, key) in enumerate(zip(points, keys, strict=True)):
         weight_error = None
@@ -386,31 +389,6 @@ def _evaluate(arms, model, pd, trajectory, cfg) -> list:
     arms.detach_payload()
     hist = run(arms, model, pd, trajectory, 1, None, controller=FELController(model, pd, cfg.feedback_delay))
     return [None if b in hist.stopped_arms else hist.mse[0, b].tolist() for b in range(arms.batch)]
-
-
-def _run_alone(sweep: SweepConfig, point: dict, key: str, cfg: ExperimentConfig, progress: RunCallback) -> dict:
-    """A point with no batched form (MLP, Adam) on the PyBullet plant."""
-    from felnn.builders import make_feedback, make_learning_rule, make_model_for, make_plant
-    from felnn.control import FELController
-    from felnn.experiments import evaluate
-    from felnn.learning import run
-
-    torch.manual_seed(cfg.seed)
-    plant = make_plant(cfg)
-    train, test = _patterns(cfg, plant, sweep.perturbation, point["seed"])
-    model = make_model_for(cfg, plant)
-    rule = make_learning_rule(cfg, model, train)
-    pd = make_feedback(cfg, plant)
-    events = {cfg.payload_at: (lambda p: p.attach_payload(cfg.payload_mass))} if cfg.payload_at is not None else {}
-    history = run(plant, model, pd, train, cfg.repetitions, rule, controller=FELController(model, pd,
-                  cfg.feedback_delay), keep_traces=(), snapshot_every=10**9, events=events,
-                  callbacks=[progress])  # fmt: skip
-    test_pd = test_mse = None
-    if test is not None and history.stopped is None:
-        test_pd = evaluate(None, test, cfg).mse[0].tolist()
-        test_mse = evaluate(model, test, cfg).mse[0].tolist()
-    plant.close()
-    return _summary(point, key, history.mse, history.stopped, test_pd, test_mse, None)
 
 
 # ------------------------------------------------------------------ the sweep

@@ -415,3 +415,98 @@ def test_the_full_exp2_curve_matches_pybullet(rule):
     batched, _ = _batched_run(cfg, plant, train, cfg.repetitions, 1)
     assert rel_err(batched.mse[:, 0, 1], single.mse[:, 1]) < 1e-6
     plant.close()
+
+
+def test_a_batched_mlp_is_its_networks_side_by_side():
+    nets = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        net = felnn.MLPInverseDynamics(hidden=16)
+        torch.nn.init.normal_(net.output.weight)  # not zero, so that the output says something
+        nets.append(net)
+    batched = felnn.BatchedMLP.stack(nets)
+    assert len(list(batched.parameters())) == 4
+    gen = torch.Generator().manual_seed(0)
+    q, qd, qdd = (torch.randn(5, 3, 3, generator=gen, dtype=torch.float64) for _ in range(3))
+    out = batched(q, qd, qdd)
+    assert out.shape == (5, 3, 3)
+    for b, net in enumerate(nets):
+        assert rel_err(out[:, b], net(q[:, b], qd[:, b], qdd[:, b])) < 1e-13
+    # One FEL step: learner b's weights move by its own arm's voltage only.
+    v_fb = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    opt = felnn.FELOptimizer(batched.parameters(), tau=1.0, dt=0.01)
+    felnn.fel_backward(batched(q[0], qd[0], qdd[0]), v_fb)
+    opt.step()
+    for b, net in enumerate(nets):
+        single = felnn.FELOptimizer(net.parameters(), tau=1.0, dt=0.01)
+        felnn.fel_backward(net(q[0, b], qd[0, b], qdd[0, b]), v_fb[b])
+        single.step()
+        assert rel_err(batched.hidden_weight.detach()[b], net.hidden.weight.detach()) < 1e-13
+
+
+def test_a_batched_mlp_run_matches_its_runs_on_pybullet():
+    cfg = ExperimentConfig.preset("exp2", model="mlp")
+    plant = PumaPlant()
+    train = make_trajectory("training", cfg, plant)
+    singles, nets = [], []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = felnn.MLPInverseDynamics(hidden=16)
+        nets.append(net)
+        copy = felnn.MLPInverseDynamics(hidden=16)
+        copy.load_state_dict(net.state_dict())
+        opt = felnn.FELOptimizer(copy.parameters(), tau=cfg.mlp_tau, dt=cfg.control_dt)
+        singles.append(felnn.run(plant, copy, PDController(cfg.kp, cfg.kd), train, 2, opt).mse)
+    batched = felnn.BatchedMLP.stack(nets)
+    opt = felnn.FELOptimizer(batched.parameters(), tau=cfg.mlp_tau, dt=cfg.control_dt)
+    hist = felnn.run(BatchedPlant(plant, batch=2), batched, BatchedPDController(cfg.kp, cfg.kd, 0.01, 3, 2), train, 2,
+                     opt)  # fmt: skip
+    for b in range(2):
+        assert rel_err(hist.mse[:, b], singles[b]) < RUN_RTOL
+    plant.close()
+
+
+def test_mlp_sweep_points_are_their_seeded_runs(tmp_path):
+    from felnn.builders import make_model_for
+
+    sweep = SweepConfig("exp2", grid={"rule": ["paper", "adam"]}, seeds=2, out=str(tmp_path),
+                        settings={"model": "mlp", "mlp_hidden": 8, "repetitions": 2, "test": None})  # fmt: skip
+    summary = run_sweep(sweep, workers=1)
+    plant = PumaPlant()
+    for point in summary["points"]:
+        cfg = sweep.config(point["point"])
+        torch.manual_seed(cfg.seed)
+        model = make_model_for(cfg, plant)
+        train = make_trajectory("training", cfg, plant)
+        alone = felnn.run(plant, model, PDController(cfg.kp, cfg.kd), train, 2, make_learning_rule(cfg, model, train))
+        assert rel_err(torch.tensor(point["curve"], dtype=torch.float64), alone.mse) < RUN_RTOL
+    assert summary["points"][0]["curve"] != summary["points"][1]["curve"]  # the seeds differ
+    plant.close()
+
+
+def _close(a, b, path="") -> None:
+    """Two plain-data results equal: numbers to RUN_RTOL, everything else exactly."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            if k not in ("wall_s", "key"):
+                _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert abs(a - b) <= RUN_RTOL * max(abs(b), 1e-300), (path, a, b)
+    else:
+        assert a == b, (path, a, b)
+
+
+@pytest.mark.parametrize("learner", ["computed_torque", "direct_inverse", "basis_rls", "mlp_adam"])
+def test_batched_ablation_jobs_equal_the_jobs_alone(learner):
+    from felnn.ablation import AblationConfig, run_job, run_jobs_batched
+
+    config = AblationConfig.quick(repetitions=4, payload_repetitions=2, seeds=2)
+    jobs = [("exp2", 0), ("exp3", 1)]
+    batched = run_jobs_batched(config, learner, jobs)
+    for (condition, seed), result in zip(jobs, batched):
+        _close(result, run_job(config, learner, condition, seed))
