@@ -158,7 +158,7 @@ def _source_hash() -> str:
     """felnn's own code: a change to it invalidates cached jobs."""
     root = Path(__file__).parent
     digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
+    for path in sorted([*root.rglob("*.py"), *root.rglob("*.c")]):  # the native kernels' sources too
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from felnn.control import PDController
-from felnn.learning import History, start_measurement
+from felnn.learning import History, batch_trajectories, start_measurement
 from felnn.models import BasisInverseDynamics
 from felnn.optim import FeedbackErrorRule
 from felnn.tensorboard import log_repetition
@@ -138,7 +138,10 @@ def _direct_inverse_batched(plant, model, feedback, trajectory, repetitions, opt
         raise ValueError(f"a batched direct inverse learning needs BasisInverseDynamics(batch={batch})")
     if not (isinstance(repetitions, int) and repetitions > 0):
         raise ValueError(f"repetitions must be a positive integer, got {repetitions!r}")
-    trajs = [trajectory] * batch if isinstance(trajectory, Trajectory) else list(trajectory)
+    if getattr(feedback, "batch", None) != batch or feedback.velocity != "difference":
+        raise ValueError(f"a batched direct inverse learning needs BatchedPDController(..., batch={batch}) with "
+                         f"velocity='difference', got {feedback!r}")  # fmt: skip
+    trajs = batch_trajectories(trajectory, batch)
     n_samples, n, dt = len(trajs[0]), trajs[0].n_joints, trajs[0].dt
     q_des = torch.stack([t.q for t in trajs], 1)  # (N, B, n)
     qd_des = torch.stack([t.qd for t in trajs], 1)
@@ -150,6 +153,7 @@ def _direct_inverse_batched(plant, model, feedback, trajectory, repetitions, opt
         q = plant.measure()
     hist = History(n, batch=batch)
     weights = [w.detach() for w in model.weights]
+    alive = torch.ones(batch, 1, dtype=torch.bool)
     for r in range(repetitions):
         qs, vs = [q], []
         for k in range(n_samples):
@@ -165,11 +169,16 @@ def _direct_inverse_batched(plant, model, feedback, trajectory, repetitions, opt
         for k in range(target.shape[0]):
             fk = [f[k] for f in feats]
             error = target[k] - torch.stack([(f * w).sum(-1) for f, w in zip(fk, weights, strict=True)], -1)
-            update(fk, error)
+            update(fk, torch.where(alive, error, 0.0))  # a stopped learner learns no more
         mse = (q_des - q_meas[:-1]).square().mean(0)
         ms_fb = v_app.square().mean(0)
-        hist.append(start_repetition + r, mse, torch.zeros_like(mse), ms_fb, ms_fb)
         finite = torch.stack([torch.isfinite(w).all(-1) for w in weights]).all(0)
-        for b in (~finite).nonzero().flatten().tolist():
-            hist.stopped_arms.setdefault(b, f"non-finite weights after repetition {start_repetition + r}")
+        for b in (~finite & alive[:, 0]).nonzero().flatten().tolist():
+            hist.stopped_arms[b] = f"non-finite weights after repetition {start_repetition + r}"
+        alive &= finite[:, None]
+        rows = [torch.where(alive, x, torch.nan) for x in (mse, torch.zeros_like(mse), ms_fb, ms_fb)]
+        hist.append(start_repetition + r, *rows)
+        if not alive.any():
+            hist.stopped = f"every arm stopped by repetition {start_repetition + r}"
+            break
     return hist

@@ -265,6 +265,8 @@ class BatchedPDController:
         """Feedback voltage (V), (B, n); desired (n,) or (B, n), measured (B, n)."""
         if q_meas.shape != (self.batch, self.n_joints):
             raise ValueError(f"q_measured must have shape ({self.batch}, {self.n_joints}), got {tuple(q_meas.shape)}")
+        if self.kp.device != q_meas.device:  # the gains follow the plant's device
+            self.kp, self.kd = self.kp.to(q_meas.device), self.kd.to(q_meas.device)
         if self.velocity == "true":
             if qd_meas is None:
                 raise ValueError('velocity="true" needs qd_measured')

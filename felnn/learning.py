@@ -24,7 +24,7 @@ from felnn.optim import FeedbackErrorRule, fel_backward
 from felnn.tensorboard import log_repetition, weight_tags
 from felnn.trajectory import Trajectory
 
-__all__ = ["History", "RunCallback", "run"]
+__all__ = ["History", "RunCallback", "batch_trajectories", "run"]
 
 #: A tracking error beyond this (rad) on any joint counts as divergence.
 DIVERGENCE_ERROR = 3.0
@@ -525,19 +525,23 @@ def _batched_feedforward(model, optimizer, trajectories: list[Trajectory], batch
             f"{type(model).__name__}"
             + (f" with batch={model.batch}" if isinstance(model, BasisInverseDynamics) else "")
         )
-    if optimizer is not None and not isinstance(optimizer, FeedbackErrorRule):
-        raise ValueError(f"a batched run learns with a rule of the FEL family, got {type(optimizer).__name__}")
     dtype = model.weights[0].dtype
+    if device is not None and model.weights[0].device != torch.device(device):
+        raise ValueError(f"the model's weights are on {model.weights[0].device}, the plant on {device}: "
+                         f"move the model there (model.to(plant.device))")  # fmt: skip
     inputs, index = _distinct(trajectories)
     inputs = [x.to(dtype) for x in inputs]
     if optimizer is None:
         return _BatchedFixed(model, inputs, index, device)
+    if not isinstance(optimizer, FeedbackErrorRule):  # Adam and the like: through autograd
+        return _BatchedAutograd(model, inputs, index, optimizer, device)
     return _BatchedFastBasis(model, inputs, index, optimizer, device)
 
 
 class _BatchedLoop:
-    """One repetition of B arms in lockstep; an arm that diverges stops alone (it is held
-    at rest with V = 0 from then on and its rows are NaN), the others go on."""
+    """One repetition of B arms in lockstep; an arm that diverges stops alone (it is put
+    back at the desired state, at rest, and gets V = 0 from then on; its rows are NaN),
+    the others go on."""
 
     def __init__(self, plant, ctrl: FELController, source, trajectories: list[Trajectory]) -> None:
         self.plant, self.ctrl, self.source = plant, ctrl, source
@@ -612,8 +616,11 @@ class _BatchedLoop:
 def _run_batched(plant, model, optimizer, trajectories, repetitions, ctrl, hooks, keep, snapshot_every,
                  start_repetition, reset, history) -> History:  # fmt: skip
     batch, n = plant.batch, plant.dof
-    if getattr(ctrl.feedback, "batch", batch) != batch:
-        raise ValueError(f"the feedback controller has batch={ctrl.feedback.batch}, the plant {batch}")
+    if getattr(ctrl.feedback, "batch", None) != batch:
+        raise ValueError(
+            f"a batched plant of {batch} arms needs a batched feedback controller of {batch} "
+            f"(felnn.BatchedPDController(..., batch={batch})), got {ctrl.feedback!r}"
+        )
     trajectory = trajectories[0]
     source = _batched_feedforward(model, optimizer, trajectories, batch, n, getattr(plant, "device", None))
     loop = _BatchedLoop(plant, ctrl, source, trajectories)
@@ -659,7 +666,7 @@ def _run_batched(plant, model, optimizer, trajectories, repetitions, ctrl, hooks
     return hist
 
 
-def _per_arm_trajectories(trajectory, batch: int) -> list[Trajectory]:
+def batch_trajectories(trajectory, batch: int) -> list[Trajectory]:
     """A batched run's trajectory: one for every arm, or a sequence of ``batch`` (each
     arm its own; the same object may repeat), all of one length, period and size."""
     if isinstance(trajectory, Trajectory):
@@ -748,9 +755,16 @@ def run(
         (``History.stopped_arms``); its per-joint tensors are (R, B, n).
     """
     batched = getattr(plant, "batch", None) is not None
+    if not batched:
+        for name, part in (("model", model), ("feedback", feedback)):
+            if getattr(part, "batch", None) is not None:
+                raise ValueError(
+                    f"{name} is batched (batch={part.batch}) but the plant is a single arm: use "
+                    f"felnn.BatchedPlant(plant, batch={part.batch})"
+                )
     trajectories = None
     if batched:
-        trajectories = _per_arm_trajectories(trajectory, plant.batch)
+        trajectories = batch_trajectories(trajectory, plant.batch)
         trajectory = trajectories[0]
     if keep_traces is None:
         keep_traces = () if batched else (0, -1)

@@ -103,10 +103,12 @@ class BasisInverseDynamics(nn.Module):
 
     def forward_features(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
         """V_i from precomputed subsystem outputs; shape (..., n), or (..., B, n) for a
-        batch of B models (features (..., sizes[j]) shared by all, or (..., B, sizes[j]))."""
+        batch of B models: features (..., B, sizes[j]), one row per learner, when the
+        next-to-last dimension is B; otherwise shared by all (to share N = B samples, give
+        them as (N, 1, sizes[j]))."""
         if self.batch is None:
             return torch.stack([f @ w for f, w in zip(features, self.weights, strict=True)], dim=-1)
-        return torch.stack([(f.unsqueeze(-2) if f.shape[-2:-1] != (self.batch,) else f).mul(w).sum(-1)
+        return torch.stack([(f if f.shape[-2:-1] in ((self.batch,), (1,)) else f.unsqueeze(-2)).mul(w).sum(-1)
                             for f, w in zip(features, self.weights, strict=True)], dim=-1)  # fmt: skip
 
     def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
@@ -300,10 +302,14 @@ class BatchedMLP(nn.Module):
         return self.template.n_joints
 
     def forward(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
-        """V_i (V), (..., B, n): inputs (..., n) shared by all learners or (..., B, n)."""
+        """V_i (V), (..., B, n): inputs (..., B, n), one row per learner, when the
+        next-to-last dimension is B; otherwise (..., n) shared by all (to share N = B
+        samples, give them as (N, 1, n))."""
         x = self.template.encode(q_d, qd_d, qdd_d)
         if x.shape[-2:-1] != (self.batch,):
-            x = x.unsqueeze(-2).expand(*x.shape[:-1], self.batch, x.shape[-1])
+            if x.shape[-2:-1] != (1,):
+                x = x.unsqueeze(-2)
+            x = x.expand(*x.shape[:-2], self.batch, x.shape[-1])
         # Elementwise products and sums over the last dimension: learner b's numbers
         # come from its own weights alone, whatever the batch.
         h = self.template.activation((x.unsqueeze(-2) * self.hidden_weight).sum(-1) + self.hidden_bias)

@@ -209,7 +209,10 @@ def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, 
                 information.diagonal(dim1=-2, dim2=-1).add_(ridge)
         else:
             information.diagonal(dim1=-2, dim2=-1).add_(ridge)
-    du = torch.linalg.solve(information, g.unsqueeze(-1)).squeeze(-1)
+    du, info = torch.linalg.solve_ex(information, g.unsqueeze(-1))
+    du = du.squeeze(-1)
+    if info.any():  # a singular matrix: NaN weights for that learner alone (its run stops)
+        du = torch.where((info != 0)[:, None], math.nan, du)
     if scale_sq is not None:
         du = du.div_(s)
     param.sub_(du)
@@ -230,8 +233,10 @@ def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) 
     float64, one regressor for the batch or one per learner, scales shared by the batch,
     the information matrices in the kernel's layout. Returns whether it ran."""
     b, m = param.shape
-    if not (param.device.type == "cpu" and param.dtype == torch.float64 and z.shape in ((m,), (b, m))
-            and (s is None or s.shape in ((m,), (b, m))) and information.stride() == (1, m * b, b)
+    tensors = [param, grad, z, information] + ([] if s is None else [s])
+    if not (all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
+            and grad.shape == (b, m) and z.shape in ((m,), (b, m)) and (s is None or s.shape in ((m,), (b, m)))
+            and information.shape == (b, m, m) and information.stride() == (1, m * b, b)
             and param.is_contiguous()):  # fmt: skip
         return False
     from felnn import native
@@ -245,8 +250,8 @@ def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) 
     status = kernel(b, m, 64, information.data_ptr(), param.data_ptr(), zc.data_ptr(), 0 if zc.ndim == 1 else m,
                     None if sc is None else sc.data_ptr(), 0 if sc is None or sc.ndim == 1 else m, g.data_ptr(),
                     lam.data_ptr(), ridge.data_ptr())  # fmt: skip
-    if status:
-        raise FloatingPointError(f"learner {status - 1}: the RLS information matrix is not positive definite")
+    if status < 0:
+        raise MemoryError("the RLS kernel could not allocate its work buffers")
     return True
 
 

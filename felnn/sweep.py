@@ -130,6 +130,14 @@ class SweepConfig:
             raise InvalidConfigError(f"perturbation must be a number of radians in [0, 0.5], got {p!r}")
         if not isinstance(self.settings, dict):
             raise InvalidConfigError(f"settings must be a mapping of config fields, got {self.settings!r}")
+        self.settings = {ExperimentConfig.canonical_key(str(k)): v for k, v in self.settings.items()}
+        for name in ("seed", "name", "logdir"):
+            if name in self.settings:
+                raise InvalidConfigError(
+                    f"{name} is not a sweep setting ("
+                    + ("the seeds are 0 .. seeds-1" if name == "seed" else "the outputs go to out")
+                    + ")"
+                )
         clash = sorted(set(self.settings) & set(self.grid))
         if clash:
             raise InvalidConfigError(f"fields {clash} are both fixed settings and grid fields")
@@ -243,6 +251,8 @@ def _batched_rule(configs: list[ExperimentConfig], model, train):
     from felnn.optim import make_optimizer
 
     c0 = configs[0]
+    if c0.rule == "adam":  # Adam on the feedback-voltage gradient, through autograd
+        return torch.optim.Adam(model.parameters(), **c0.adam)
     if c0.rule == "paper":
         tau = _per_arm(configs, lambda c: c.tau) if _batchable_tau(c0) else c0.tau_for(model)
         return make_optimizer("paper", model.parameters(), tau=tau, dt=c0.control_dt)
@@ -297,8 +307,18 @@ def run_batch(spec: dict, report: Callable[[float], object] | None = None) -> li
     process and a Ray task give the same bits. Returns one result per point.
 
     ``report(points)``, if given, is called after every training repetition with the
-    share of the batch's points that repetition stands for (for a progress bar)."""
+    share of the batch's points that repetition stands for (for a progress bar). The
+    caller's torch thread count and random state are as they were afterwards."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            return _run_spec(spec, report)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_spec(spec: dict, report) -> list[dict]:
     sweep = SweepConfig(**spec["sweep"])
     points, keys = spec["points"], spec["keys"]
     configs = [sweep.config(p) for p in points]
@@ -403,12 +423,18 @@ def _local_map(specs: list[dict], workers: int, report) -> Iterable[list[dict]]:
     with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         queue = manager.Queue() if report is not None else None
         pending = {pool.submit(run_batch, s, None if queue is None else queue.put) for s in specs}
-        while pending:
-            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            while queue is not None and not queue.empty():
-                report(queue.get())
-            for fut in done:
-                yield fut.result()
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                while queue is not None and not queue.empty():
+                    report(queue.get())
+                for fut in done:
+                    yield fut.result()
+        except BaseException:
+            # A batch failed (or Ctrl-C): the queued ones are not started; what finished
+            # is already cached.
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def run_sweep(
@@ -448,17 +474,6 @@ def run_sweep(
         return _run_sweep(sweep, backend, workers, address, use_cache, progress, retries)
 
 
-def _ray_cpus(address) -> int:
-    """CPUs of the Ray cluster the sweep will use (this machine's without one)."""
-    try:
-        import ray
-    except ImportError:
-        return os.cpu_count() or 1
-    if ray.is_initialized():
-        return int(ray.cluster_resources().get("CPU", 1))
-    return os.cpu_count() or 1 if address is None else 1
-
-
 def _point_path(out: Path, key: str) -> Path:
     return out / "points" / f"{key}.json"
 
@@ -480,7 +495,12 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
     reused = len(results)
     key_of = {json.dumps(p, sort_keys=True, default=str): k for p, k in zip(points, keys, strict=True)}
     fields = dataclasses.asdict(sweep)
-    parts = _ray_cpus(address) if backend == "ray" else (workers or os.cpu_count() or 1)
+    session = None
+    if backend == "ray" and todo:
+        from felnn.sweep_ray import RaySession
+
+        session = RaySession(address)  # joined first: its CPUs decide how the groups are cut
+    parts = session.cpus if session is not None else (workers or os.cpu_count() or 1)
     specs = [{"sweep": fields, "points": b, "keys": [key_of[json.dumps(p, sort_keys=True, default=str)] for p in b]}
              for b in sweep.batches(todo, parts)]  # fmt: skip
     bar = None
@@ -497,10 +517,8 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
 
     t0 = time.perf_counter()
     try:
-        if backend == "ray":
-            from felnn.sweep_ray import ray_map
-
-            batches = ray_map(run_batch, specs, address=address, retries=retries)
+        if session is not None:
+            batches = session.map(run_batch, specs, retries=retries)
         else:
             batches = _local_map(specs, min(workers or os.cpu_count() or 1, max(len(specs), 1)),
                                  report if bar is not None else None)  # fmt: skip
@@ -516,6 +534,8 @@ def _run_sweep(sweep, backend, workers, address, use_cache, progress, retries) -
     finally:
         if bar is not None:
             bar.close()
+        if session is not None:
+            session.close()
     summary = summarize(sweep, [results[k] for k in keys])
     summary.update(points_run=len(todo), points_reused=reused, batches=len(specs), wall_s=time.perf_counter() - t0,
                    backend=backend)  # fmt: skip

@@ -7,6 +7,7 @@ joints) is at most :data:`felnn.sweep.STABLE_RATIO` times its first repetition's
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from pathlib import Path
@@ -18,8 +19,12 @@ from felnn.storage import atomic_write_text
 __all__ = ["cells", "summarize"]
 
 
+def _hashable(value):
+    return json.dumps(value, sort_keys=True) if isinstance(value, (list, dict)) else value
+
+
 def _cell_key(sweep, point: dict) -> tuple:
-    return tuple(point[k] for k in sweep.grid)
+    return tuple(_hashable(point[k]) for k in sweep.grid)
 
 
 def _stats(values: list[float]) -> tuple[float | None, float | None]:
@@ -39,12 +44,12 @@ def cells(sweep, results: list[dict]) -> list[dict]:
     for r in results:
         grouped.setdefault(_cell_key(sweep, r["point"]), []).append(r)
     out = []
-    for key, rs in grouped.items():
+    for rs in grouped.values():
         finals = [_mean(r["mse_final"]) if r["stopped"] is None else None for r in rs]
         ratios = [r["final_over_first"] for r in rs]
-        tests = [_mean(r["test_mse"]) if r["test_mse"] is not None else None for r in rs]
+        tests = [_mean(r["test_mse"]) if r["stopped"] is None and r["test_mse"] is not None else None for r in rs]
         out.append({
-            **dict(zip(sweep.grid, key, strict=True)),
+            **dict(zip(sweep.grid, (rs[0]["point"][k] for k in sweep.grid), strict=True)),
             "seeds": len(rs),
             "stable": sum(r["stable"] for r in rs),
             "stopped": sum(r["stopped"] is not None for r in rs),
@@ -69,7 +74,8 @@ def _table(sweep, rows: list[dict]) -> str:
 
 def _stability_map(sweep, rows: list[dict], path: Path) -> Path | None:
     """Share of stable seeds over the grid's first two fields (the others pooled), with
-    each cell's median final / first ratio written in it."""
+    the final / first MSE written in each cell: the mean over its seeds (the median of
+    those means where other fields are pooled)."""
     from felnn.figures import plt, save_figure
 
     names = list(sweep.grid)
@@ -81,7 +87,8 @@ def _stability_map(sweep, rows: list[dict], path: Path) -> Path | None:
     label = [[""] * len(xs) for _ in ys]
     for iy, y in enumerate(ys):
         for ix, x in enumerate(xs):
-            mine = [r for r in rows if r[names[0]] == x and (y is None or r[names[1]] == y)]
+            mine = [r for r in rows if _hashable(r[names[0]]) == _hashable(x)
+                    and (y is None or _hashable(r[names[1]]) == _hashable(y))]  # fmt: skip
             seeds = sum(r["seeds"] for r in mine)
             share[iy][ix] = sum(r["stable"] for r in mine) / seeds if seeds else math.nan
             ratios = [r["final_over_first"][0] for r in mine if r["final_over_first"][0] is not None]
@@ -98,7 +105,8 @@ def _stability_map(sweep, rows: list[dict], path: Path) -> Path | None:
         ax.set_ylabel(names[1])
     else:
         ax.set_yticks([])
-    ax.set_title(f"{sweep.experiment}: share of seeds learning stably\n(text: median final / first MSE)", fontsize=9)
+    ax.set_title(f"{sweep.experiment}: share of seeds learning stably\n(text: final / first MSE, mean over seeds)",
+                 fontsize=9)  # fmt: skip
     fig.colorbar(image, ax=ax, label="stable share")
     return save_figure(fig, path)
 

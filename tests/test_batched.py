@@ -45,7 +45,12 @@ def _puma_as_urdf_arm(tmp_path):
     return felnn.ArmPlant(str(path))
 
 
-@pytest.mark.parametrize("native", [True, False], ids=["C", "torch"])
+#: The C kernel, where this machine can compile it (the library falls back to torch).
+NATIVE = [pytest.param(True, id="C", marks=pytest.mark.skipif(not felnn.native.available(), reason="no C compiler")),
+          pytest.param(False, id="torch")]  # fmt: skip
+
+
+@pytest.mark.parametrize("native", NATIVE)
 @pytest.mark.parametrize("dof", [3, 6])
 def test_one_control_period_matches_pybullet_with_payloads(dof, native, rng):
     plant = PumaPlant(dof=dof)
@@ -112,6 +117,7 @@ def test_each_arm_has_its_own_parameters(rng):
     assert not torch.equal(q_b[0], q_b[1])
 
 
+@pytest.mark.skipif(not felnn.native.available(), reason="no C compiler")
 def test_the_c_kernel_and_the_torch_path_agree(rng):
     plant = PumaPlant()
     a = BatchedPlant(plant, batch=5, native=True)

@@ -8,8 +8,9 @@ C loops with the arm index innermost, which the compiler vectorizes across arms.
 :func:`load` compiles ``<name>.c`` of this folder with the system C compiler (``cc``,
 or ``$CC``) into the per-user cache (``felnn.storage.cache_dir("native")``), named by a
 hash of the source, the flags and the CPU, written atomically, and loads it with
-ctypes. Without a compiler, or with ``FELNN_NATIVE=0``, it returns None and the callers
-take their torch path (same numbers to rounding, slower on CPU).
+ctypes. Without a compiler, or with ``FELNN_NATIVE=0`` (read when a kernel is first
+loaded in a process), it returns None and the callers take their torch path (same
+numbers to rounding, slower on CPU).
 """
 
 from __future__ import annotations
@@ -65,13 +66,26 @@ def available() -> bool:
     return shutil.which(os.environ.get("CC", "cc")) is not None
 
 
+def _compiler_signature() -> str:
+    """The compiler and its version: part of a library's name, so that another compiler
+    never serves a library built by this one."""
+    cc = os.environ.get("CC", "cc")
+    try:
+        done = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+        return cc + (done.stdout.splitlines() or [""])[0]
+    except (OSError, subprocess.SubprocessError):
+        return cc
+
+
 def _compile(source: Path, target: Path) -> bool:
     cc = os.environ.get("CC", "cc")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / target.name
-        for extra in (_LIBMVEC, []):
-            # libmvec is glibc's; elsewhere (musl, macOS) the scalar libm is used.
-            cmd = [cc, *_FLAGS, str(source), "-o", str(out), *extra, "-lm"]
+        # libmvec is glibc's (elsewhere, musl or macOS, the scalar libm is used), and a
+        # compiler without -march=native gets the generic target.
+        generic = [f for f in _FLAGS if f != "-march=native"]
+        for flags, extra in ((_FLAGS, _LIBMVEC), (_FLAGS, []), (generic, [])):
+            cmd = [cc, *flags, str(source), "-o", str(out), *extra, "-lm"]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode == 0:
                 storage.atomic_write_bytes(target, out.read_bytes())
@@ -87,7 +101,8 @@ def load(name: str) -> ctypes.CDLL | None:
     if not available():
         return None
     source = _HERE / f"{name}.c"
-    key = hashlib.sha256(source.read_bytes() + " ".join(_FLAGS + _LIBMVEC).encode() + _cpu_signature().encode())
+    key = hashlib.sha256(source.read_bytes() + " ".join(_FLAGS + _LIBMVEC).encode() + _cpu_signature().encode()
+                         + _compiler_signature().encode())  # fmt: skip
     target = storage.cache_dir("native") / f"{name}-{key.hexdigest()[:16]}.so"
     if not target.exists() and not _compile(source, target):
         return None

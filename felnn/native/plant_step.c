@@ -42,6 +42,8 @@ int felnn_plant_period(
     const double *cv,     /* (B, n): gain * saturated voltage, N m */
     double *q, double *qd /* (B, n), in and out */)
 {
+    /* Returns the number of arms whose state is not finite after the period (-1: out of
+     * memory); their rows hold NaN, the others are exact. */
     (void)block;
     /* Atom layout: 0 = one, 1..T cos, T+1..2T sin, rates, n qdd atoms (= 1: the mass
      * terms carry their column), n tanh atoms. */
@@ -130,7 +132,8 @@ int felnn_plant_period(
                     const double *ljk = m + ((size_t)j * n + k) * nbmax;
                     FOR_A mjj[a] -= ljk[a] * ljk[a];
                 }
-                for (int a = 0; a < nb; ++a) if (!(mjj[a] > 0.0)) status = a0 + a + 1;
+                /* Not positive definite (a non-finite state): sqrt gives NaN in that lane
+                 * alone, which its arm carries on; the other arms are untouched. */
                 FOR_A mjj[a] = sqrt(mjj[a]);
                 for (int i = j + 1; i < n; ++i) {
                     double *mij = m + ((size_t)i * n + j) * nbmax;
@@ -141,7 +144,6 @@ int felnn_plant_period(
                     FOR_A mij[a] /= mjj[a];
                 }
             }
-            if (status) goto done;
             for (int j = 0; j < n; ++j) {
                 double *rj = r + (size_t)j * nbmax;
                 for (int k = 0; k < j; ++k) {
@@ -170,6 +172,9 @@ int felnn_plant_period(
             const double *xj = x + (size_t)j * nbmax, *vj = v + (size_t)j * nbmax;
             for (int a = 0; a < nb; ++a) { q[(size_t)(a0 + a) * n + j] = xj[a]; qd[(size_t)(a0 + a) * n + j] = vj[a]; }
         }
+        for (int a = 0; a < nb; ++a)
+            for (int j = 0; j < n; ++j)
+                if (!isfinite(q[(size_t)(a0 + a) * n + j]) || !isfinite(qd[(size_t)(a0 + a) * n + j])) { ++status; break; }
     }
 done:
     free(atoms); free(mono); free(x); free(v); free(u); free(r); free(m); free(cb);

@@ -8,7 +8,9 @@
  * line is a loop the compiler vectorizes across learners. There are only IEEE-exact
  * operations here (+ - * / sqrt, no contraction into FMA: -ffp-contract=off), so the
  * vector and scalar forms of a loop agree to the bit: learner b's numbers never depend
- * on another's or on the batch size. */
+ * on another's or on the batch size. A learner whose matrix is not positive definite
+ * gets NaN weights (its run then stops); the function returns how many have
+ * non-finite weights (-1: out of memory). */
 #include <math.h>
 #include <stdlib.h>
 
@@ -48,7 +50,7 @@ int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *
                 const double *ljk = L + ((size_t)j * m + k) * block;
                 FOR_A ljj[a] -= ljk[a] * ljk[a];
             }
-            FOR_A { if (!(ljj[a] > 0.0)) status = a0 + a + 1; ljj[a] = sqrt(ljj[a]); }
+            FOR_A ljj[a] = sqrt(ljj[a]); /* not positive definite: NaN in that lane alone */
             for (int i = j + 1; i < m; ++i) {
                 double *lij = L + ((size_t)i * m + j) * block;
                 for (int k = 0; k < j; ++k) {
@@ -58,7 +60,6 @@ int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *
                 FOR_A lij[a] /= ljj[a];
             }
         }
-        if (status) goto done;
         /* R x = g / s: forward then backward substitution. */
         for (int j = 0; j < m; ++j) {
             double *xj = x + (size_t)j * block;
@@ -85,6 +86,9 @@ int felnn_rls_step(int B, int m, int block, double *R, double *w, const double *
             for (int a = 0; a < nb; ++a)
                 w[(size_t)(a0 + a) * m + k] -= xk[a] / (s ? s[(size_t)(a0 + a) * s_stride + k] : 1.0);
         }
+        for (int a = 0; a < nb; ++a)
+            for (int k = 0; k < m; ++k)
+                if (!isfinite(w[(size_t)(a0 + a) * m + k])) { ++status; break; }
     }
 done:
     free(L); free(x); free(zb);

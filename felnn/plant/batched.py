@@ -19,7 +19,8 @@ Newton-Euler model (the plant's truth) at random states; PyBullet is the referen
 the tests compare with, per control period and over whole runs.
 
 Two implementations of the same arithmetic: a C kernel (:mod:`felnn.native`,
-vectorized across arms, CPU) and torch (any device, CUDA included). They agree to
+vectorized across arms, CPU) and torch (device-agnostic code for CUDA, not yet run on a
+GPU here; ``index_add`` on CUDA is not deterministic to the bit). They agree to
 rounding; an arm's numbers never depend on the other arms' in either.
 """
 
@@ -215,10 +216,15 @@ class BatchedPlant:
     def _payloads(self, payload, default) -> list[float]:
         if payload is None:
             values = list(default)
-        elif isinstance(payload, (int, float)) and not isinstance(payload, bool):
-            values = [float(payload)] * self.batch
         else:
-            t = torch.as_tensor(payload, dtype=torch.float64).reshape(-1)
+            if isinstance(payload, (bool, str, bytes)):
+                raise TypeError(f"payload must be a number or {self.batch} numbers (kg), got {payload!r}")
+            try:
+                t = torch.as_tensor(payload, dtype=torch.float64).reshape(-1)
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(f"payload must be a number or {self.batch} numbers (kg), got {payload!r}") from None
+            if t.numel() == 1:
+                t = t.expand(self.batch)
             if t.numel() != self.batch:
                 raise ValueError(f"payload must be one number or {self.batch} (one per arm), got {t.numel()}")
             values = t.tolist()
@@ -356,9 +362,11 @@ class BatchedPlant:
         """Put only the arms where ``mask`` ((B,) bool) is true at (q, qd) ((dof,) or
         (B, dof); default the rest pose, at rest); the others go on untouched. The clock
         is shared and does not change."""
-        mask = torch.as_tensor(mask, dtype=torch.bool).cpu()
-        if mask.shape != (self.batch,):
-            raise ValueError(f"mask must have shape ({self.batch},), got {tuple(mask.shape)}")
+        mask = torch.as_tensor(mask).cpu()
+        if mask.dtype != torch.bool or mask.shape != (self.batch,):
+            raise ValueError(
+                f"mask must be a bool tensor of shape ({self.batch},), got {mask.dtype} {tuple(mask.shape)}"
+            )
         qv = self._batched("q", None if q is None else torch.as_tensor(q).cpu(), self._rest())
         qdv = self._batched("qd", None if qd is None else torch.as_tensor(qd).cpu(),
                             torch.zeros(self.dof, dtype=torch.float64))  # fmt: skip
@@ -415,15 +423,25 @@ class BatchedPlant:
         """Restore :meth:`get_state`'s output."""
         if not torch.equal(torch.as_tensor(state["payload"], dtype=torch.float64), self.payload):
             self.attach_payload(state["payload"])
-        self._put(self._batched("state['q']", state["q"], None), self._batched("state['qd']", state["qd"], None))
-        self._steps = int(state["steps"])
-        self._last = torch.as_tensor(state["last_voltage"], dtype=torch.float64).to(self.device).clone()
+        q, qd = self._batched("state['q']", state["q"], None), self._batched("state['qd']", state["qd"], None)
+        last = self._batched("state['last_voltage']", state["last_voltage"], None)
+        # A saved state may lie past a limit (the arms have no stops): only speeds are checked.
+        fast = qd.abs() > MAX_JOINT_SPEED
+        if fast.any():
+            b, j = (int(x) for x in fast.nonzero()[0])
+            raise ValueError(f"state['qd'][{b}, {j}]={qd[b, j].item()!r} rad/s exceeds {MAX_JOINT_SPEED} rad/s")
+        steps = state["steps"]
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"state['steps'] must be a non-negative integer, got {steps!r}")
+        self._put(q, qd)
+        self._steps = steps
+        self._last = last.to(self.device)
 
     # ------------------------------------------------------------------ payload
     def attach_payload(self, mass) -> None:
         """Put a point mass (kg) at every arm's hand: one number or B of them; replaces any."""
-        if isinstance(mass, bool) or not isinstance(mass, (int, float, list, tuple, torch.Tensor, np.ndarray)):
-            raise TypeError(f"payload mass must be a number or {self.batch} numbers (kg), got {mass!r}")
+        if mass is None:
+            raise TypeError(f"payload mass must be a number or {self.batch} numbers (kg), got None")
         self._set_payload(self._payloads(mass, default=None))
 
     def detach_payload(self) -> None:
@@ -433,7 +451,9 @@ class BatchedPlant:
     # ------------------------------------------------------------------ stepping
     def step(self, voltage) -> torch.Tensor:
         """Hold ``voltage`` (V, (B, dof)) for one control period; returns the measured
-        angles (B, dof). Each motor saturates at its limit."""
+        angles (B, dof). Each motor saturates at its limit. An arm whose state stops
+        being finite (its A + M no longer positive definite) comes back as NaN, alone;
+        :func:`felnn.run` then stops that arm."""
         v = torch.as_tensor(voltage)
         if v.shape != (self.batch, self.dof):
             raise ValueError(f"voltage must have shape ({self.batch}, {self.dof}), got {tuple(v.shape)}")
@@ -453,12 +473,8 @@ class BatchedPlant:
 
     def _native_period(self, cv: torch.Tensor) -> None:
         dp = native.as_pointer
-        status = _kernel()(*self._static_args, dp(self._coef_np), cv.data_ptr(), dp(self._q), dp(self._qd))
-        if status:
-            raise FloatingPointError(
-                f"arm {status - 1}: A + M(q) is not positive definite at q = {self._q[status - 1].tolist()} "
-                "(a non-finite state?)"
-            )
+        if _kernel()(*self._static_args, dp(self._coef_np), cv.data_ptr(), dp(self._q), dp(self._qd)) < 0:
+            raise MemoryError("the batched plant's kernel could not allocate its work buffers")
 
     def _torch_period(self, cv: torch.Tensor) -> None:
         t, n, dt = self._tables, self.dof, self.physics_dt
@@ -482,10 +498,9 @@ class BatchedPlant:
             mm = torch.zeros(batch, n * n, dtype=torch.float64, device=self.device)
             mm.index_add_(1, self._mass_flat_t, self._coef_mass * m[:, self._mass_mono_t])
             chol, info = torch.linalg.cholesky_ex(mm.reshape(batch, n, n))
-            if info.any():
-                b = int(info.nonzero()[0])
-                raise FloatingPointError(f"arm {b}: A + M(q) is not positive definite at q = {q[b].tolist()}")
             qdd = torch.cholesky_solve(r.unsqueeze(-1), chol).squeeze(-1)
+            if info.any():  # not positive definite (a non-finite state): NaN for that arm alone
+                qdd = torch.where((info != 0)[:, None], math.nan, qdd)
             qd = qd + dt * qdd
             q = q + dt * qd
         self._q, self._qd = q, qd
