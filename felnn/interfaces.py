@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["Basis", "FastPlant", "FeedbackController", "Plant"]
+__all__ = ["Basis", "BatchOfPlants", "FastPlant", "FeedbackController", "Plant"]
 
 
 @runtime_checkable
@@ -42,6 +42,45 @@ class Plant(Protocol):
 
     def measure(self) -> torch.Tensor:
         """The measured angles now (rad), (n,)."""
+        ...
+
+
+@runtime_checkable
+class BatchOfPlants(Protocol):
+    """B arms in lockstep (:class:`felnn.BatchedPlant`): what :func:`felnn.run` needs to
+    run B learners, one per arm. States and voltages are (B, n).
+
+    Attributes:
+        batch: Number of arms B (the loop tells a batch from a single arm by it).
+        dof: Number of joints n.
+        control_dt: Control period (s).
+        device: Where the states live.
+    """
+
+    batch: int
+    dof: int
+    control_dt: float
+    device: torch.device
+
+    def reset(self, q=None, qd=None) -> torch.Tensor:
+        """Every arm at ``q``, ``qd`` ((n,) or (B, n)); returns the measured angles (B, n)."""
+        ...
+
+    def step(self, voltage) -> torch.Tensor:
+        """Hold ``voltage`` (V, (B, n)) for one control period; returns the measured angles
+        (B, n), NaN for an arm whose state stopped being finite."""
+        ...
+
+    def measure(self) -> torch.Tensor:
+        """The measured angles now (rad), (B, n)."""
+        ...
+
+    def measure_velocity(self) -> torch.Tensor:
+        """The measured joint velocities now (rad/s), (B, n)."""
+        ...
+
+    def reset_arms(self, mask, q=None, qd=None) -> None:
+        """Put only the arms where ``mask`` ((B,) bool) is true at ``q``, ``qd``."""
         ...
 
 

@@ -16,8 +16,9 @@ sample nearby movements. MLP points run as a :class:`felnn.BatchedMLP`, each net
 initialized under its own point's seed.
 
 Backends: ``"local"`` (the default: a process pool on this machine) and ``"ray"``
-(:func:`felnn.sweep_ray.ray_map`; tasks that die are retried). Both run the same
-:func:`run_batch` on the same batches, so their results are identical.
+(:class:`felnn.sweep_ray.RaySession`; tasks that die are retried). Both run the same
+:func:`run_batch`, and a point's numbers do not depend on its batch, so their results
+are identical on the same kind of CPU.
 """
 
 from __future__ import annotations

@@ -516,3 +516,12 @@ def test_batched_ablation_jobs_equal_the_jobs_alone(learner):
     batched = run_jobs_batched(config, learner, jobs)
     for (condition, seed), result in zip(jobs, batched):
         _close(result, run_job(config, learner, condition, seed))
+
+
+def test_the_batched_plant_is_a_batch_of_plants():
+    from felnn.interfaces import BatchOfPlants, Plant
+
+    plant = PumaPlant()
+    assert isinstance(BatchedPlant(plant, batch=2), BatchOfPlants)
+    assert not isinstance(plant, BatchOfPlants) and isinstance(plant, Plant)
+    plant.close()
