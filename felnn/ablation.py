@@ -47,11 +47,10 @@ from felnn.models import BasisInverseDynamics, BatchedMLP
 from felnn.optim import make_optimizer
 from felnn.plant.puma import PAPER_PAYLOAD
 from felnn.reports import RECOVERY_FACTOR, first_at_or_below, relative_weight_error
-from felnn.storage import RunLock, atomic_write_json, finite_json
-from felnn.trajectory import Trajectory, random_multisine, test_pattern, training_pattern
+from felnn.storage import RunLock, atomic_write_json, finite_json, source_digest
+from felnn.trajectory import Trajectory, random_multisine, seeded_offset, test_pattern, training_pattern
 
 __all__ = [
-    "BATCHED_LEARNERS",
     "CONDITIONS",
     "LEARNERS",
     "AblationConfig",
@@ -151,26 +150,11 @@ class AblationConfig:
         keep = {
             k: v for k, v in asdict(self).items() if k not in ("learners", "conditions", "seeds", "workers", "logdir")
         }
-        return hashlib.sha256(json.dumps({**keep, "source": _source_hash()}, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _source_hash() -> str:
-    """felnn's own code: a change to it invalidates cached jobs."""
-    root = Path(__file__).parent
-    digest = hashlib.sha256()
-    for path in sorted([*root.rglob("*.py"), *root.rglob("*.c")]):  # the native kernels' sources too
-        digest.update(path.relative_to(root).as_posix().encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
+        return hashlib.sha256(json.dumps({**keep, "source": source_digest()}, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _rms_speed(traj: Trajectory) -> list[float]:
     return traj.qd.square().mean(0).sqrt().tolist()
-
-
-def _offset(seed: int, size: float, n: int) -> torch.Tensor:
-    gen = torch.Generator().manual_seed(10_000 + seed)
-    return (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * size
 
 
 def _generalization_family(config: AblationConfig, seed: int, rms: list[float], limits) -> dict[float, list]:
@@ -209,7 +193,7 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
     exp = dataclasses.replace(base, **overrides) if overrides else base
     plant = PumaPlant()
     limits = plant.params.joint_limits
-    offset = _offset(seed, config.perturbation, plant.dof)
+    offset = seeded_offset(seed, config.perturbation, plant.dof)
     train = training_pattern().perturbed(offset)
     test = test_pattern().perturbed(offset)
     train.check_limits(limits)
@@ -284,10 +268,6 @@ def run_job(config: AblationConfig, learner: str, condition: str, seed: int, key
     return result
 
 
-#: Learners :func:`run_jobs_batched` runs: all of them.
-BATCHED_LEARNERS = tuple(LEARNERS)
-
-
 def _batched_evaluation(model, trajectories: list[Trajectory], kp, kd, dt: float) -> torch.Tensor:
     """:func:`felnn.experiments.evaluate` for B arms: one repetition of each arm's own
     trajectory on fresh arms, no learning; the mean squares (B, n)."""
@@ -318,15 +298,15 @@ def _batched_rule(exp: ExperimentConfig, model: BasisInverseDynamics, trains: li
 
 
 def run_jobs_batched(config: AblationConfig, learner: str, jobs: list[tuple[str, int]], key: str | None = None) -> list:
-    """Every (condition, seed) of ``jobs`` for one learner of :data:`BATCHED_LEARNERS`,
+    """Every (condition, seed) of ``jobs`` for one learner of :data:`LEARNERS`,
     as one batch of arms: the same steps and results as :func:`run_job` for each (each
     arm with its own seed's patterns and its condition's gains; learner b sees only arm
     b's signals), in one pass of the batched engine."""
     from felnn.control import BatchedPDController
     from felnn.plant import BatchedPlant, PumaPlant
 
-    if learner not in BATCHED_LEARNERS:
-        raise ValueError(f"learner {learner!r} has no batched form; batched learners are {BATCHED_LEARNERS}")
+    if learner not in LEARNERS:
+        raise ValueError(f"unknown learner {learner!r}; choose from {list(LEARNERS)}")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     batch = len(jobs)
@@ -341,7 +321,7 @@ def run_jobs_batched(config: AblationConfig, learner: str, jobs: list[tuple[str,
     patterns = {}
     for _, seed in jobs:
         if seed not in patterns:
-            offset = _offset(seed, config.perturbation, plant.dof)
+            offset = seeded_offset(seed, config.perturbation, plant.dof)
             train, test = training_pattern().perturbed(offset), test_pattern().perturbed(offset)
             train.check_limits(limits)
             patterns[seed] = (train, test, _generalization_family(config, seed, _rms_speed(training_pattern()),

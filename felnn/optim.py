@@ -187,28 +187,26 @@ def nlms_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor,
 
 def rls_batched(param: torch.Tensor, grad: torch.Tensor, feature: torch.Tensor, information: torch.Tensor, *,
                 forgetting, delta, regularized: bool, scale_sq: torch.Tensor | None,
-                scale: torch.Tensor | None = None) -> None:  # fmt: skip
+                scale: torch.Tensor | None = None, ridge=None) -> None:  # fmt: skip
     """:func:`rls` for B weight vectors at once: ``param``, ``grad`` (B, m), ``feature``
     (B, m) or (m,), ``information`` (B, m, m); ``forgetting`` and ``delta`` a float or a
-    (B, 1) tensor, one per learner. ``scale`` may pass ``scale_sq.sqrt()`` made once.
+    (B, 1) tensor, one per learner. ``scale`` and ``ridge`` may pass ``scale_sq.sqrt()``
+    and the regularization (1 - forgetting) / delta (0 unregularized), made once.
 
     On the CPU in float64 the C kernel of :mod:`felnn.native` does the arithmetic (the
     same operations, vectorized across learners); elsewhere torch does."""
     s = None if scale_sq is None else (scale if scale is not None else scale_sq.sqrt())
+    if ridge is None:
+        ridge = (1.0 - forgetting) / delta if regularized else 0.0
     z = feature if s is None else feature / s
-    if _native_rls(param, grad, z, information, forgetting, delta, regularized, s):
+    if _native_rls(param, grad, z, information, forgetting, ridge, s):
         return
     g = grad if s is None else grad / s
     z = z.expand_as(param)
     lam = forgetting if isinstance(forgetting, float) else forgetting[:, :, None]
     information.mul_(lam).add_(z[:, :, None] * z[:, None, :])
-    if regularized:
-        ridge = (1.0 - forgetting) / delta
-        if isinstance(ridge, float):
-            if ridge:
-                information.diagonal(dim1=-2, dim2=-1).add_(ridge)
-        else:
-            information.diagonal(dim1=-2, dim2=-1).add_(ridge)
+    if isinstance(ridge, torch.Tensor) or ridge:
+        information.diagonal(dim1=-2, dim2=-1).add_(ridge)
     du, info = torch.linalg.solve_ex(information, g.unsqueeze(-1))
     du = du.squeeze(-1)
     if info.any():  # a singular matrix: NaN weights for that learner alone (its run stops)
@@ -228,7 +226,7 @@ def rls_information(batch: int, m: int, delta, dtype=torch.float64, device=None)
     return out
 
 
-def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) -> bool:
+def _native_rls(param, grad, z, information, forgetting, ridge, s) -> bool:
     """:func:`rls_batched` by the C kernel (:mod:`felnn.native`) where it applies: CPU,
     float64, one regressor for the batch or one per learner, scales shared by the batch,
     the information matrices in the kernel's layout. Returns whether it ran."""
@@ -244,7 +242,8 @@ def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) 
     kernel = native.function("rls_step", "felnn_rls_step", "iiipppipippp")
     if kernel is None:
         return False
-    lam, ridge = _lam_ridge(forgetting, delta, regularized, b)
+    lam, ridge = (torch.as_tensor(x, dtype=torch.float64).expand(b, 1).reshape(b).contiguous() for x in (forgetting,
+                                                                                                         ridge))  # fmt: skip
     g, zc = grad.contiguous(), z.contiguous()
     sc = None if s is None else s.contiguous()
     status = kernel(b, m, 64, information.data_ptr(), param.data_ptr(), zc.data_ptr(), 0 if zc.ndim == 1 else m,
@@ -253,26 +252,6 @@ def _native_rls(param, grad, z, information, forgetting, delta, regularized, s) 
     if status < 0:
         raise MemoryError("the RLS kernel could not allocate its work buffers")
     return True
-
-
-_LAM_RIDGE: dict = {}
-
-
-def _lam_ridge(forgetting, delta, regularized: bool, b: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """lam and (1 - lam) / delta (0 unregularized) as contiguous (B,) float64 vectors,
-    kept for the same forgetting and delta objects (a rule passes the same every step)."""
-    entry = _LAM_RIDGE.get((id(forgetting), id(delta), regularized, b))
-    if entry is not None and entry[0] is forgetting and entry[1] is delta:
-        return entry[2], entry[3]
-    lam = torch.as_tensor(forgetting, dtype=torch.float64).expand(b, 1).reshape(b).contiguous()
-    if regularized:
-        ridge = ((1.0 - lam) / torch.as_tensor(delta, dtype=torch.float64).expand(b, 1).reshape(b)).contiguous()
-    else:
-        ridge = torch.zeros(b, dtype=torch.float64)
-    if len(_LAM_RIDGE) > 64:
-        _LAM_RIDGE.clear()
-    _LAM_RIDGE[(id(forgetting), id(delta), regularized, b)] = (forgetting, delta, lam, ridge)
-    return lam, ridge
 
 
 def _per_learner(name: str, value, params: Sequence[torch.Tensor], check: Callable[[float], bool], rule: str):
@@ -647,27 +626,29 @@ class RLSOptimizer(FeedbackErrorRule):
         return state["R"]
 
     def _bound_batch_kernel(self, w, group, i):
-        lam, delta = self._learner_columns(w, group)
-        info, scale_sq, wd, regularized = self._information(w, group), self._scale_sq(w, group, i), w.detach(), group[
-            "regularized"]  # fmt: skip
+        lam, delta, ridge = self._learner_columns(w, group)
+        info, scale_sq, wd = self._information(w, group), self._scale_sq(w, group, i), w.detach()
         scale = None if scale_sq is None else scale_sq.sqrt()
+        regularized = group["regularized"]
 
         def update(f: torch.Tensor, v: torch.Tensor) -> None:
             rls_batched(wd, f * (-v), f, info, forgetting=lam, delta=delta, regularized=regularized,
-                        scale_sq=scale_sq, scale=scale)  # fmt: skip
+                        scale_sq=scale_sq, scale=scale, ridge=ridge)  # fmt: skip
 
         return update
 
-    def _learner_columns(self, p, group) -> tuple[torch.Tensor, torch.Tensor]:
-        """The group's forgetting and delta as (B, 1) float64 columns, made again only
-        when the group's values change."""
+    def _learner_columns(self, p, group) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The group's forgetting, delta and regularization (1 - forgetting) / delta (0
+        unregularized) as (B, 1) float64 columns, made again only when the group's
+        values change."""
         state = self.state[p]
-        given = (group["forgetting"], group["delta"])
+        given = (group["forgetting"], group["delta"], group["regularized"])
         cached = state.get("_columns")
-        if cached is None or cached[0][0] is not given[0] or cached[0][1] is not given[1]:
-            cols = tuple(torch.as_tensor(v, dtype=torch.float64, device=p.device).expand(p.shape[0]).reshape(-1, 1)
-                         .contiguous() for v in given)  # fmt: skip
-            cached = state["_columns"] = (given, cols)
+        if cached is None or any(a is not b for a, b in zip(cached[0], given, strict=True)):
+            lam, delta = (torch.as_tensor(v, dtype=torch.float64, device=p.device).expand(p.shape[0]).reshape(-1, 1)
+                          .contiguous() for v in given[:2])  # fmt: skip
+            ridge = (1.0 - lam) / delta if given[2] else torch.zeros_like(lam)
+            cached = state["_columns"] = (given, (lam, delta, ridge))
         return cached[1]
 
     def covariance(self, p: torch.Tensor) -> torch.Tensor:
@@ -677,9 +658,9 @@ class RLSOptimizer(FeedbackErrorRule):
 
     def _kernel(self, p, grad, f, group, i) -> None:
         if p.ndim == 2:  # a batch of learners, one per row
-            lam, delta = self._learner_columns(p, group)
+            lam, delta, ridge = self._learner_columns(p, group)
             rls_batched(p, grad, f, self._information(p, group), forgetting=lam, delta=delta,
-                        regularized=group["regularized"], scale_sq=self._scale_sq(p, group, i))  # fmt: skip
+                        regularized=group["regularized"], scale_sq=self._scale_sq(p, group, i), ridge=ridge)  # fmt: skip
             return
         if p.ndim != 1:
             raise ValueError(

@@ -18,6 +18,7 @@ construction and is taken over.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -44,6 +45,7 @@ __all__ = [
     "previous_checkpoint",
     "read_sealed_json",
     "save_checkpoint",
+    "source_digest",
     "write_sealed_json",
 ]
 
@@ -352,6 +354,19 @@ def cache_dir(*parts: str) -> Path:
             if st.st_mode & 0o077:
                 os.chmod(level, 0o700)
     return folder
+
+
+@functools.cache
+def source_digest() -> str:
+    """SHA-256 of felnn's own code, Python and the native kernels' C: part of every
+    cache key, so that a change to the code invalidates what it computed. Read once per
+    process (a sweep keys every point with it)."""
+    root = Path(__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted([*root.rglob("*.py"), *root.rglob("*.c")]):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 def sha256_file(path: str | Path) -> str:

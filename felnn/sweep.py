@@ -40,7 +40,8 @@ import torch
 
 from felnn.config import PRESETS, RULE_OPTIONS, ExperimentConfig, InvalidConfigError
 from felnn.learning import RunCallback
-from felnn.storage import RunLock, atomic_write_json, read_sealed_json, write_sealed_json
+from felnn.storage import RunLock, atomic_write_json, read_sealed_json, source_digest, write_sealed_json
+from felnn.trajectory import seeded_offset
 
 __all__ = ["BATCHABLE", "SWEEP_SCHEMA", "SweepConfig", "parse_grid", "run_batch", "run_sweep"]
 
@@ -181,10 +182,8 @@ class SweepConfig:
     def key(self, point: dict) -> str:
         """Hash of everything a point's numbers depend on: its config, the perturbation
         and felnn's source code."""
-        from felnn.ablation import _source_hash
-
         identity = self.config(point).identity()
-        text = json.dumps({"config": identity, "perturbation": self.perturbation, "source": _source_hash()},
+        text = json.dumps({"config": identity, "perturbation": self.perturbation, "source": source_digest()},
                           sort_keys=True, default=str)  # fmt: skip
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -224,19 +223,13 @@ def _flat(identity: dict) -> dict:
 
 
 # ------------------------------------------------------------------ one batch
-def _offset(seed: int, size: float, n: int) -> torch.Tensor:
-    from felnn.ablation import _offset as ablation_offset
-
-    return ablation_offset(seed, size, n)
-
-
 def _patterns(cfg: ExperimentConfig, plant, perturbation: float, seed: int):
     from felnn.builders import make_trajectory
 
     train = make_trajectory(cfg.train, cfg, plant)
     test = make_trajectory(cfg.test, cfg, plant) if cfg.test is not None else None
     if perturbation:
-        offset = _offset(seed, perturbation, plant.dof)
+        offset = seeded_offset(seed, perturbation, plant.dof)
         train = train.perturbed(offset)
         test = test.perturbed(offset) if test is not None else None
         train.check_limits(plant.limits)

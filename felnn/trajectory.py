@@ -14,6 +14,7 @@ __all__ = [
     "multisine",
     "random_multisine",
     "rms_scaled_amplitudes",
+    "seeded_offset",
     "test_pattern",
     "training_pattern",
 ]
@@ -153,6 +154,14 @@ class Trajectory:
         """The trajectory shifted by constant joint offsets (rad), shape (n,)."""
         offset = torch.as_tensor(offset, dtype=torch.float64)
         return Trajectory(self.t, self.q + offset, self.qd, self.qdd, self.dt)
+
+
+def seeded_offset(seed: int, size: float, n: int) -> torch.Tensor:
+    """A constant joint offset (rad), shape (n,), uniform in [-size, size], the same for
+    the same seed: how a seed shifts a pattern (``trajectory.perturbed(offset)``) in the
+    ablation and in sweeps."""
+    gen = torch.Generator().manual_seed(10_000 + seed)
+    return (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * size
 
 
 def multisine(

@@ -32,7 +32,7 @@ double tanh(double);
 #define FOR_A _Pragma("GCC ivdep") for (int a = 0; a < BLOCK; ++a)
 
 int felnn_plant_period(
-    int B, int n, int nsub, double dt, double inv_width, int block,
+    int B, int n, int nsub, double dt, double inv_width,
     int T, const int *ang_ptr, const int *ang_idx,
     int R, const int *rate_ptr, const int *rate_idx,
     int P, const int *parent, const int *atom,
@@ -44,7 +44,6 @@ int felnn_plant_period(
 {
     /* Returns the number of arms whose state is not finite after the period (-1: out of
      * memory); their rows hold NaN, the others are exact. */
-    (void)block;
     /* Atom layout: 0 = one, 1..T cos, T+1..2T sin, rates, n qdd atoms (= 1: the mass
      * terms carry their column), n tanh atoms. */
     const int n_atoms = 1 + 2 * T + R + 2 * n;

@@ -413,6 +413,12 @@ class ArmPlant(VoltageArm):
         by Newton-Euler plus the motor model; ignores the voltage limit."""
         return _motor_voltage(self.arm, self._motor_tensors(), self.coulomb_width, *self._tensors(q, qd, qdd))
 
+    def inverse_dynamics_with_payload(self, mass: float, q, qd, qdd) -> torch.Tensor:
+        """:meth:`inverse_dynamics` of the arm carrying a payload of ``mass`` kg (what
+        :meth:`description_with_payload` describes), without changing the plant."""
+        return _motor_voltage(self.description_with_payload(mass), self._motor_tensors(), self.coulomb_width,
+                              *self._tensors(q, qd, qdd))  # fmt: skip
+
     def frozen_inverse_dynamics(self):
         """:meth:`inverse_dynamics` of the arm as it is now, as a callable that a later
         payload change does not affect (the computed-torque baseline's model)."""

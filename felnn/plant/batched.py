@@ -49,8 +49,8 @@ _REFERENCE_PAYLOAD = 1.0
 
 
 class _Tables:
-    """A symbolic basis as the kernel's tables: atoms, monomial tree, and the terms of
-    bias and mass matrix, each term a (row, [column,] monomial) with one coefficient per
+    """A symbolic basis as the kernel's tables: atoms, the monomial tree (with qdd = 1,
+    levels of equal degree in order), and the terms of bias and mass matrix, each term a (row, [column,] monomial) with one coefficient per
     arm made by :meth:`coefficients`."""
 
     def __init__(self, basis) -> None:
@@ -59,28 +59,37 @@ class _Tables:
         self.basis, self.n = basis, n
         self.angles = [list(g) for g in mod.ANGLES]
         self.rates = [list(g) for g in mod.RATES]
-        self.parent = list(mod.PARENT)
-        self.atom = list(mod.ATOM)
-        self.levels = list(mod.LEVELS)
+        parent, atom = list(mod.PARENT), list(mod.ATOM)
         T, R = len(self.angles), len(self.rates)
         qdd0 = 1 + 2 * T + R
-        # Column of the qdd factor of each monomial, -1 if none (at most one: V is linear in qdd).
-        column = [-1] * len(self.parent)
-        for k in range(1, len(self.parent)):
-            a = self.atom[k]
-            own = a - qdd0 if qdd0 <= a < qdd0 + n else -1
-            if own >= 0 and column[self.parent[k]] >= 0:
+        # Column of the qdd factor of each monomial, -1 if none (at most one: V is linear
+        # in qdd). With qdd set to 1 a qdd factor multiplies by one: such a monomial is
+        # its parent's value (``same``), and only the others are computed.
+        column, same = [-1] * len(parent), list(range(len(parent)))
+        for k in range(1, len(parent)):
+            own = atom[k] - qdd0 if qdd0 <= atom[k] < qdd0 + n else -1
+            if own >= 0 and column[parent[k]] >= 0:
                 raise ValueError("the basis is not linear in the accelerations")
-            column[k] = own if own >= 0 else column[self.parent[k]]
+            column[k] = own if own >= 0 else column[parent[k]]
+            same[k] = same[parent[k]] if own >= 0 else k
+        depth = [0] * len(parent)
+        for k in range(1, len(parent)):
+            depth[k] = depth[same[parent[k]]] + 1
+        kept = sorted((k for k in range(len(parent)) if same[k] == k), key=lambda k: (depth[k], k))
+        new = {k: i for i, k in enumerate(kept)}
+        self.parent = [0] + [new[same[parent[k]]] for k in kept[1:]]
+        self.atom = [0] + [atom[k] for k in kept[1:]]
+        self.levels = [sum(1 for k in kept if depth[k] == d) for d in range(max(depth[k] for k in kept) + 1)]
         offsets = np.cumsum([0, *mod.SIZES])
         bias, mass = {}, {}
         sources = []  # (combined index, is_mass, flat weight index, ratio)
         for j, k, ratio, mono in mod.TERMS:
-            key = (j, mono) if column[mono] < 0 else (j, column[mono], mono)
-            table = bias if column[mono] < 0 else mass
+            col, mono = column[mono], new[same[mono]]
+            key = (j, mono) if col < 0 else (j, col, mono)
+            table = bias if col < 0 else mass
             if key not in table:
                 table[key] = len(table)
-            sources.append((table[key], column[mono] >= 0, int(offsets[j] + k), float(ratio), j))
+            sources.append((table[key], col >= 0, int(offsets[j] + k), float(ratio), j))
         self.bias_keys, self.mass_keys = list(bias), list(mass)
         nb = len(bias)
         self.n_bias, self.n_mass = nb, len(mass)
@@ -88,7 +97,6 @@ class _Tables:
         self.term_weight = torch.tensor([s[2] for s in sources])
         self.term_ratio = torch.tensor([s[3] for s in sources], dtype=torch.float64)
         self.term_joint = torch.tensor([s[4] for s in sources])
-        self.sizes = tuple(mod.SIZES)
 
     def coefficients(self, weights: Sequence[torch.Tensor], gain: torch.Tensor) -> torch.Tensor:
         """Torque-space coefficients (n_bias + n_mass,) of one arm from its basis weights
@@ -96,17 +104,6 @@ class _Tables:
         flat = torch.cat([w.to(torch.float64) for w in weights])
         values = flat[self.term_weight] * self.term_ratio * gain[self.term_joint]
         return torch.zeros(self.n_bias + self.n_mass, dtype=torch.float64).index_add_(0, self.term_target, values)
-
-
-def _truth_voltage(plant: ArmPlant, description, q, qd, qdd) -> torch.Tensor:
-    """Voltage by the plant's own Newton-Euler model of ``description`` (which may carry
-    a payload the plant does not): the independent check of the batch's weights."""
-    from felnn.plant.arm_plant import _motor_voltage
-    from felnn.plant.ground_truth import inverse_dynamics
-
-    if hasattr(plant, "params"):  # the PUMA: its chain model
-        return inverse_dynamics(plant.params, description, q, qd, qdd, motors=plant.params.motors_for(plant.dof))
-    return _motor_voltage(description, plant._motor_tensors(), plant.coulomb_width, q, qd, qdd)
 
 
 def _same_form(a: ArmPlant, b: ArmPlant) -> str | None:
@@ -162,7 +159,6 @@ class BatchedPlant:
             if why is not None:
                 raise ValueError(f"plant[{i}] cannot share a batch with plant[0]: {why}")
         first = plants[0]
-        self._plants = plants
         self.batch, self.dof = batch, first.dof
         self.physics_dt, self.control_dt = first.physics_dt, first.control_dt
         self.encoder_resolution = first.encoder_resolution
@@ -184,7 +180,7 @@ class BatchedPlant:
         lo = torch.tensor([a for a, _ in self.limits], dtype=torch.float64)
         hi = torch.tensor([b for _, b in self.limits], dtype=torch.float64)
         self._lo, self._hi = lo, hi
-        self._torch_tables()
+        self._kernel_tables()
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -203,15 +199,11 @@ class BatchedPlant:
     def _derive_tables(self, plant: ArmPlant) -> _Tables:
         from felnn.symbolic import symbolic_basis
 
-        width = plant.coulomb_width
-        if hasattr(plant, "params"):
-            # A Chain knows its exact zeros: a smaller basis. Derived with a payload so
-            # that the payload's terms are there; every arm is checked below anyway.
-            ref = plant.description_with_payload(_REFERENCE_PAYLOAD)
-            basis = symbolic_basis(ref, gravity=plant.gravity, structural=True, sign_width=width)
-        else:
-            basis = symbolic_basis(plant.description_with_payload(0.0), sign_width=width)
-        return _Tables(basis)
+        # A PUMA's chain knows its exact zeros (a smaller basis; other arms' descriptions
+        # give the general one). Derived with a payload so that the payload's terms are
+        # there; every arm's weights are checked before use anyway.
+        reference = plant.description_with_payload(_REFERENCE_PAYLOAD)
+        return _Tables(symbolic_basis(reference, gravity=plant.gravity, sign_width=plant.coulomb_width))
 
     def _payloads(self, payload, default) -> list[float]:
         if payload is None:
@@ -239,11 +231,11 @@ class BatchedPlant:
         if key not in self._weights_cache:
             description = plant.description_with_payload(mass)
             weights = symbolic_true_weights(self._tables.basis, description, plant.motors)
-            self._check_weights(plant, description, weights, b)
+            self._check_weights(plant, mass, weights, b)
             self._weights_cache[key] = self._tables.coefficients(weights, self._gain[b])
         return self._weights_cache[key]
 
-    def _check_weights(self, plant, description, weights, b: int) -> None:
+    def _check_weights(self, plant, mass: float, weights, b: int) -> None:
         n = self.dof
         gen = torch.Generator().manual_seed(0)
         lo = torch.tensor([max(a, -math.pi) for a, _ in self.limits], dtype=torch.float64)
@@ -253,7 +245,7 @@ class BatchedPlant:
         qdd = 20 * torch.rand(_CHECK_STATES, n, generator=gen, dtype=torch.float64) - 10
         phi = self._tables.basis(q, qd, qdd)
         v = torch.stack([f @ w for f, w in zip(phi, weights, strict=True)], -1)
-        truth = _truth_voltage(plant, description, q, qd, qdd)
+        truth = plant.inverse_dynamics_with_payload(mass, q, qd, qdd)
         err = (v - truth).abs().max().item() / max(truth.abs().max().item(), 1e-300)
         if not err <= _CHECK_TOLERANCE:
             raise RuntimeError(
@@ -270,7 +262,7 @@ class BatchedPlant:
             c = coef.to(self.device)
             self._coef_bias, self._coef_mass = c[:, : self._tables.n_bias], c[:, self._tables.n_bias :]
 
-    def _torch_tables(self) -> None:
+    def _kernel_tables(self) -> None:
         t, dev = self._tables, self.device
         n = self.dof
         if self._native:
@@ -291,7 +283,7 @@ class BatchedPlant:
             ip = _int_pointer
             # The kernel's fixed arguments (the tables live as long as this plant).
             self._static_args = (
-                self.batch, self.dof, self._n_sub, self.physics_dt, 1.0 / self.coulomb_width, 0,
+                self.batch, self.dof, self._n_sub, self.physics_dt, 1.0 / self.coulomb_width,
                 len(t.angles), ip(self._ang_ptr), ip(self._ang_idx), len(t.rates), ip(self._rate_ptr),
                 ip(self._rate_idx), len(t.parent), ip(self._parent), ip(self._atom),
                 t.n_bias, ip(self._bias_row), ip(self._bias_mono),
@@ -329,7 +321,7 @@ class BatchedPlant:
         return t
 
     def _rest(self) -> torch.Tensor:
-        return torch.tensor(self._plants[0]._rest_pose(), dtype=torch.float64)
+        return torch.tensor(self._source[0].rest_pose, dtype=torch.float64)
 
     def reset(self, q=None, qd=None) -> torch.Tensor:
         """Put every arm at (q, qd) and the clock at 0; returns the measured angles (B, dof).
@@ -524,4 +516,4 @@ def _int_pointer(array: np.ndarray) -> int:
 
 
 def _kernel():
-    return native.function("plant_step", "felnn_plant_period", "iiiddi" + "ipp" * 2 + "ipp" + "ipp" + "ippp" + "pppp")
+    return native.function("plant_step", "felnn_plant_period", "iiidd" + "ipp" * 4 + "ippp" + "pppp")

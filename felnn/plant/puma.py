@@ -117,13 +117,12 @@ class PumaPlant(ArmPlant):
         return MAX_PAYLOAD
 
     def _with_payload(self, mass: float):
-        # The payload sits at the hand (3 DOF) or the flange (6 DOF), as in the paper.
-        self._chain = puma260_chain(self.params, mass, self._dof)
+        self._chain = self.description_with_payload(mass)
         return self._arm_of(self._chain)
 
     def description_with_payload(self, mass: float):
-        """The chain (:attr:`chain`) carrying a payload of ``mass`` kg at the hand,
-        without changing the plant."""
+        """The chain (:attr:`chain`) carrying a payload of ``mass`` kg, without changing
+        the plant: at the hand (3 DOF) or the flange (6 DOF), as in the paper."""
         return puma260_chain(self.params, float(mass), self._dof)
 
     def attach_payload(self, mass: float = PAPER_PAYLOAD) -> None:
@@ -151,6 +150,12 @@ class PumaPlant(ArmPlant):
         """Voltage (V) that realizes (q, qd, qdd) now, by the independent Newton-Euler
         model of the chain plus the motor model; shapes (..., dof). Ignores the voltage limit."""
         return _inverse_dynamics(self.params, self._chain, *self._puma_tensors(q, qd, qdd), motors=self._puma_motors)
+
+    def inverse_dynamics_with_payload(self, mass: float, q, qd, qdd) -> torch.Tensor:
+        """:meth:`inverse_dynamics` of the chain carrying a payload of ``mass`` kg,
+        without changing the plant."""
+        return _inverse_dynamics(self.params, self.description_with_payload(mass), *self._puma_tensors(q, qd, qdd),
+                                 motors=self._puma_motors)  # fmt: skip
 
     def frozen_inverse_dynamics(self):
         """:meth:`inverse_dynamics` of the arm as it is now, as a callable that a later

@@ -100,6 +100,11 @@ class VoltageArm:
     def _rest_pose(self) -> list[float]:
         return [0.0] * self.dof
 
+    @property
+    def rest_pose(self) -> list[float]:
+        """The joint angles (rad) :meth:`reset` puts the arm at by default."""
+        return self._rest_pose()
+
     def _joint_label(self, j: int) -> str:
         return f"joint {j + 1}"
 
