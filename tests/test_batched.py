@@ -525,3 +525,22 @@ def test_the_batched_plant_is_a_batch_of_plants():
     assert isinstance(BatchedPlant(plant, batch=2), BatchOfPlants)
     assert not isinstance(plant, BatchOfPlants) and isinstance(plant, Plant)
     plant.close()
+
+
+def test_a_short_6dof_batched_run_matches_pybullet_with_a_payload():
+    plant = PumaPlant(dof=6)
+    train = felnn.test_pattern(plant)
+    basis = felnn.symbolic_basis(plant)
+    pd = felnn.PDController.for_plant(plant)
+    events = {1: lambda p: p.attach_payload(0.315)}
+    model = BasisInverseDynamics(basis)
+    single = felnn.run(plant, model, pd, train, 2, felnn.FELOptimizer(model.parameters(), tau=1e4), events=events)
+    plant.detach_payload()
+    batched_model = BasisInverseDynamics(basis, batch=2)
+    batched = felnn.run(BatchedPlant(plant, batch=2), batched_model,
+                        BatchedPDController(pd.kp, pd.kd, pd.dt, 6, 2), train, 2,
+                        felnn.FELOptimizer(batched_model.parameters(), tau=1e4), events=events)  # fmt: skip
+    for b in range(2):
+        assert rel_err(batched.mse[:, b], single.mse) < RUN_RTOL
+        assert rel_err(batched_model.weights[0].detach()[b], model.weights[0].detach()) < RUN_RTOL
+    plant.close()
